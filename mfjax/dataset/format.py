@@ -1,0 +1,195 @@
+"""The on-disk format of an mfjax trajectory dataset: fields, dims, split rule, checksums.
+
+One record is one fold-stage trajectory. Per record (F = num_frames = 21, N = num_points
+= 2048, K = max grasped vertices per gripper, P = garment parameter count; G = 2 grippers):
+
+  trajectory        float32 [F, N, 3]  metres, z up; frame 0 = the state before the stage;
+                                       the same mesh vertex ids in every frame.
+  vertex_ids        int32   [N]        mesh vertex id of each point (>= 0).
+  grasp_vertex_ids  int32   [G, K]     mesh vertex ids each gripper holds, padded with -1.
+  grasp_paths       float32 [G, F, 3]  gripper position at each frame (0 when inactive).
+  grasp_active      bool    [G]        whether the gripper is used in this stage.
+  garment_id        int32   []         the garment the stage belongs to.
+  stage             int32   []         stage index within the garment's fold (0, 1, 2).
+  success           bool    []         the oracle's success after this stage.
+  params            float32 [P]        garment parameters (padded by the generator).
+  category          str                one of `CATEGORIES`.
+  task_id           str                e.g. "short-sleeve/left".
+  text              str                the instruction.
+  split             str                "train" or "test" (assigned by the `SplitRule`).
+
+Layout of a dataset root::
+
+  root/config.json               the generation config (JSON, sorted keys) and split rule.
+  root/shards/00000/<field>.npy  one raw `.npy` per array field, records stacked on axis 0
+                                 (memory-mappable with `np.load(mmap_mode="r")`).
+  root/shards/00000/strings.json the string fields, one list per field.
+  root/shards/00000/shard.json   count, config hash, and per-file shape/dtype/size/SHA-256.
+  root/manifest.json             written last: every shard with its files and checksums, the
+                                 config and seed, dims, split rule, counts and garment ids
+                                 per split.
+
+Every file is deterministic for a given input (sorted JSON keys, no timestamps), so the same
+seed gives byte-identical datasets.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+from typing import Any
+
+import numpy as np
+
+from mfjax.garments.garment import CATEGORIES
+
+FORMAT_NAME = "mfjax-trajectories"
+FORMAT_VERSION = 1
+NUM_GRIPPERS = 2
+SPLITS = ("train", "test")
+
+# name -> (dtype, per-record shape with symbolic dims).
+ARRAY_FIELDS: dict[str, tuple[str, tuple[str | int, ...]]] = {
+    "trajectory": ("float32", ("F", "N", 3)),
+    "vertex_ids": ("int32", ("N",)),
+    "grasp_vertex_ids": ("int32", (NUM_GRIPPERS, "K")),
+    "grasp_paths": ("float32", (NUM_GRIPPERS, "F", 3)),
+    "grasp_active": ("bool", (NUM_GRIPPERS,)),
+    "garment_id": ("int32", ()),
+    "stage": ("int32", ()),
+    "success": ("bool", ()),
+    "params": ("float32", ("P",)),
+}
+STRING_FIELDS = ("category", "task_id", "text", "split")
+# Fields the caller supplies (split is assigned by the writer from the garment id).
+INPUT_STRING_FIELDS = ("category", "task_id", "text")
+FLOAT_FIELDS = tuple(k for k, (d, _) in ARRAY_FIELDS.items() if d.startswith("float"))
+
+
+@dataclasses.dataclass(frozen=True)
+class SplitRule:
+    """Whole garments are held out: `garment_id % modulus == test_remainder` -> "test".
+
+    MetaFold's rule is modulus 5, remainder 0 (every fifth garment is a test garment).
+    """
+
+    modulus: int = 5
+    test_remainder: int = 0
+
+    def __post_init__(self):
+        if int(self.modulus) < 1:
+            raise ValueError(f"SplitRule.modulus must be >= 1, got {self.modulus}")
+        if not 0 <= int(self.test_remainder) < int(self.modulus):
+            raise ValueError(
+                f"SplitRule.test_remainder must be in [0, {self.modulus}), got {self.test_remainder}")
+
+    def of(self, garment_id: int) -> str:
+        return "test" if int(garment_id) % int(self.modulus) == int(self.test_remainder) else "train"
+
+    def to_json(self) -> dict[str, int]:
+        return {"modulus": int(self.modulus), "test_remainder": int(self.test_remainder)}
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> "SplitRule":
+        return cls(modulus=int(d["modulus"]), test_remainder=int(d["test_remainder"]))
+
+
+def canonical_json(obj: Any) -> bytes:
+    """Deterministic JSON bytes (sorted keys, fixed separators, UTF-8, trailing newline)."""
+    return (json.dumps(obj, sort_keys=True, indent=1, ensure_ascii=False,
+                       allow_nan=False) + "\n").encode("utf-8")
+
+
+def config_hash(config: dict[str, Any], split_rule: SplitRule) -> str:
+    """SHA-256 of the config and split rule: the identity a resumed writer must match."""
+    return hashlib.sha256(canonical_json({"config": config, "split": split_rule.to_json()})).hexdigest()
+
+
+def sha256_file(path: str, chunk: int = 1 << 22) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while True:
+            b = f.read(chunk)
+            if not b:
+                break
+            h.update(b)
+    return h.hexdigest()
+
+
+def write_bytes_atomic(path: str, data: bytes) -> None:
+    """Write to `path` through a temporary name and rename (atomic on POSIX)."""
+    tmp = f"{path}.tmp-{os.getpid()}"
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def resolve_shape(shape: tuple[str | int, ...], dims: dict[str, int]) -> tuple[int, ...]:
+    return tuple(int(dims[s]) if isinstance(s, str) else int(s) for s in shape)
+
+
+def infer_dims(record: dict[str, Any]) -> dict[str, int]:
+    """The dims F, N, K, P of one record (raises ValueError on a malformed record)."""
+    try:
+        traj = np.asarray(record["trajectory"])
+        gids = np.asarray(record["grasp_vertex_ids"])
+        params = np.asarray(record["params"])
+    except KeyError as e:
+        raise ValueError(f"record is missing field {e.args[0]!r}") from None
+    if traj.ndim != 3 or traj.shape[2] != 3:
+        raise ValueError(f"trajectory must be [F, N, 3], got shape {traj.shape}")
+    if gids.ndim != 2 or gids.shape[0] != NUM_GRIPPERS:
+        raise ValueError(f"grasp_vertex_ids must be [{NUM_GRIPPERS}, K], got shape {gids.shape}")
+    if params.ndim != 1:
+        raise ValueError(f"params must be [P], got shape {params.shape}")
+    return {"F": int(traj.shape[0]), "N": int(traj.shape[1]), "K": int(gids.shape[1]),
+            "P": int(params.shape[0])}
+
+
+def check_record(record: dict[str, Any], dims: dict[str, int], where: str = "record") -> dict[str, Any]:
+    """Validate one input record against `dims`; return it with arrays cast to the format dtypes.
+
+    Raises ValueError naming the field and the problem (missing, shape, dtype, non-finite,
+    bad id, unknown category).
+    """
+    out: dict[str, Any] = {}
+    for name, (dtype, shape) in ARRAY_FIELDS.items():
+        if name not in record:
+            raise ValueError(f"{where}: missing field {name!r}")
+        raw = np.asarray(record[name])
+        want = resolve_shape(shape, dims)
+        if raw.shape != want:
+            raise ValueError(f"{where}: field {name!r} has shape {raw.shape}, expected {want}")
+        if dtype == "bool":
+            if raw.dtype != np.bool_:
+                raise ValueError(f"{where}: field {name!r} must be bool, got {raw.dtype}")
+        elif dtype.startswith("int"):
+            if not np.issubdtype(raw.dtype, np.integer):
+                raise ValueError(f"{where}: field {name!r} must be an integer array, got {raw.dtype}")
+            if raw.size and (raw.min() < np.iinfo(np.int32).min or raw.max() > np.iinfo(np.int32).max):
+                raise ValueError(f"{where}: field {name!r} overflows int32")
+        else:
+            if not np.issubdtype(raw.dtype, np.floating):
+                raise ValueError(f"{where}: field {name!r} must be a float array, got {raw.dtype}")
+            if not np.all(np.isfinite(raw)):
+                raise ValueError(f"{where}: field {name!r} has non-finite values (NaN/inf)")
+        out[name] = raw.astype(dtype, copy=False)
+    if np.any(out["vertex_ids"] < 0):
+        raise ValueError(f"{where}: vertex_ids must be >= 0")
+    if np.any(out["grasp_vertex_ids"] < -1):
+        raise ValueError(f"{where}: grasp_vertex_ids must be >= 0 or -1 (padding)")
+    if int(out["stage"]) < 0:
+        raise ValueError(f"{where}: stage must be >= 0, got {int(out['stage'])}")
+    for name in INPUT_STRING_FIELDS:
+        if name not in record:
+            raise ValueError(f"{where}: missing field {name!r}")
+        if not isinstance(record[name], (str, np.str_)):
+            raise ValueError(f"{where}: field {name!r} must be a str, got {type(record[name]).__name__}")
+        out[name] = str(record[name])
+    if out["category"] not in CATEGORIES:
+        raise ValueError(f"{where}: unknown category {out['category']!r}; expected one of {CATEGORIES}")
+    return out
