@@ -1,0 +1,71 @@
+"""Host-side driver: run a rollout in chunks and, when a collision buffer overflows,
+reallocate larger capacities and redo the chunk (the jax-md neighbour-list pattern)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mfjax.sim.model import with_capacity
+from mfjax.sim.state import OVERFLOW_BITS, check_overflow
+from mfjax.sim.step import rollout
+
+_JITTED = {}
+
+
+def _jitted(batched: bool, record_every: int, self_collision: bool):
+  key = (batched, record_every, self_collision)
+  if key not in _JITTED:
+    f = lambda m, s, c: rollout(m, s, c, record_every, self_collision)
+    if batched:
+      f = jax.vmap(f, in_axes=(0, 0, 1))
+    _JITTED[key] = jax.jit(f)
+  return _JITTED[key]
+
+
+def rollout_with_retry(model, state, controls, *, chunk_steps: int = 20, record_every: int = 1,
+                       self_collision: bool = True, batched: bool = False,
+                       max_retries: int = 4, growth: float = 1.5):
+  """Runs `rollout` chunk by chunk; on an overflow bit, grows capacities and redoes it.
+
+  Args:
+    model, state: one cloth, or a batch (leading axis B) when `batched`.
+    controls: Control with a leading [T] axis (batched: [T, B, ...]).
+    chunk_steps: steps per chunk (a multiple of record_every).
+  Returns:
+    (final state, frames [T // record_every, V, 3] (batched: [B, T//k, V, 3]), the model
+    with the capacities finally used).
+  Raises:
+    RuntimeError if the overflow persists after max_retries reallocations.
+  """
+  t = controls.gripper_pos.shape[0]
+  if chunk_steps % record_every:
+    raise ValueError(f"chunk_steps {chunk_steps} must be a multiple of record_every {record_every}")
+  frames = []
+  start = 0
+  while start < t:
+    stop = min(t, start + chunk_steps)
+    ctrl = jax.tree.map(lambda a: a[start:stop], controls)
+    for attempt in range(max_retries + 1):
+      new_state, fr = _jitted(batched, record_every, self_collision)(model, state, ctrl)
+      before = np.asarray(state.error_bits) & OVERFLOW_BITS
+      now = np.asarray(new_state.error_bits) & OVERFLOW_BITS
+      if not np.any(now & ~before):
+        break
+      if attempt == max_retries:
+        raise RuntimeError(f"rollout_with_retry: collision buffers still overflow after "
+                           f"{max_retries} reallocations (cell {model.cell_capacity}, "
+                           f"neighbours {model.neighbour_capacity})")
+      need_cell = int(np.max(np.asarray(new_state.max_cell_occupancy)))
+      need_nbr = int(np.max(np.asarray(new_state.max_neighbours)))
+      model = with_capacity(
+          model,
+          cell_capacity=max(int(np.ceil(model.cell_capacity * growth)),
+                            int(np.ceil(need_cell * 1.25))),
+          neighbour_capacity=max(int(np.ceil(model.neighbour_capacity * growth)),
+                                 int(np.ceil(need_nbr * 1.25))))
+    state = new_state
+    frames.append(fr)
+    start = stop
+  return state, jnp.concatenate(frames, axis=1 if batched else 0), model

@@ -1,0 +1,48 @@
+"""Grasping: grippers that grab the free vertices near them and drive them kinematically."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+
+def update_grasp(state, control, vertex_mask: jax.Array, radius):
+  """Applies the rising and falling edges of `control.gripper_on` at the start of a step.
+
+  A falling edge releases the gripper's vertices; a rising edge grabs the free, real
+  vertices within `radius` of `control.gripper_pos` (gripper 0 first), recording their
+  offsets. Returns (grasp_owner int32 [V], grasp_offset float32 [V, 3], start_pos
+  float32 [G, 3]: where each gripper starts this step's linear motion).
+  """
+  on = control.gripper_on.astype(bool)
+  prev_on = state.gripper_on
+  rising = on & ~prev_on
+  owner = state.grasp_owner
+  held_by_off = (owner >= 0) & ~on[jnp.clip(owner, 0)]
+  owner = jnp.where(held_by_off, -1, owner)
+  offset = jnp.where(held_by_off[:, None], 0.0, state.grasp_offset)
+  x = state.positions
+  for g in range(on.shape[0]):
+    rel = x - control.gripper_pos[g]
+    near = jnp.sum(rel * rel, axis=-1) < radius * radius
+    grab = rising[g] & (owner < 0) & vertex_mask & near
+    owner = jnp.where(grab, g, owner)
+    offset = jnp.where(grab[:, None], rel, offset)
+  start_pos = jnp.where(rising[:, None] | ~prev_on[:, None], control.gripper_pos,
+                        state.gripper_pos)
+  return owner, offset, start_pos
+
+
+def kinematic_positions(x: jax.Array, owner: jax.Array, offset: jax.Array,
+                        gripper_pos: jax.Array) -> jax.Array:
+  """Positions with held vertices placed at gripper_pos[owner] + offset. x [V,3]."""
+  held = owner >= 0
+  target = gripper_pos[jnp.clip(owner, 0)] + offset
+  return jnp.where(held[:, None], target, x)
+
+
+def grasped_vertex_ids(state, gripper: int, capacity: int) -> jax.Array:
+  """int32 [capacity] ids of the vertices held by `gripper`, padded with -1 (host or jit)."""
+  held = state.grasp_owner == gripper
+  idx = jnp.nonzero(held, size=capacity, fill_value=-1)[0]
+  return idx.astype(jnp.int32)

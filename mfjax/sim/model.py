@@ -1,0 +1,276 @@
+"""`ClothModel`: what does not change during a rollout, built on the host in NumPy.
+
+All per-vertex constraint data is stored as fixed-valence incidence lists ([V, K] arrays
+of neighbour ids), so every solver pass is a gather (`x[nbr]`) followed by a sum over the
+K axis; no scatter. Empty slots point at the vertex itself and are masked out.
+
+Garments of different sizes are padded to one capacity (`vertex_capacity`, valences,
+collision capacities) so that a batch of models can be stacked and `vmap`ped.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from mfjax.sim import bending, collision
+from mfjax.sim.params import SimParams
+
+
+@struct.dataclass
+class ClothModel:
+  """Static description of one cloth (or, stacked, a batch of cloths).
+
+  V = vertex capacity, Ke / Kb / Kx = stretch / bending / exclusion valences, E / F = edge
+  and face capacity. Padding vertices have `vertex_mask` False and zero inverse mass.
+
+  Attributes:
+    rest_positions: float32 [V, 3], the mesh as given (m).
+    inv_mass: float32 [V], 1 / (density x area / 3 summed over adjacent faces); 0 padding.
+    vertex_mask: bool [V].
+    num_vertices: int32 [], real vertices (they occupy ids 0..num_vertices-1).
+    edge_nbr: int32 [V, Ke], neighbours along mesh edges (stretch and shear).
+    edge_rest: float32 [V, Ke], rest lengths of those edges.
+    edge_mask: bool [V, Ke].
+    bend_nbr: int32 [V, Kb], the vertices opposite this one across a shared edge.
+    bend_rest: float32 [V, Kb], rest distances of those pairs.
+    bend_mask: bool [V, Kb].
+    exclude_nbr: int32 [V, Kx], vertices within two edge rings (geodesically closer than
+      any colliding pair may be): self-collision skips them. -1 padding.
+    edges: int32 [E, 2], each undirected edge once (for strain metrics), padding [0, 0].
+    edge_list_mask: bool [E].
+    faces: int32 [F, 3], padding [0, 0, 0].
+    face_mask: bool [F].
+    params: SimParams.
+    cell_capacity: static int, max vertices per spatial-hash bucket.
+    neighbour_capacity: static int, max self-collision candidates per vertex.
+    hash_size: static int, buckets in the spatial hash (a power of two).
+  """
+
+  rest_positions: jax.Array
+  inv_mass: jax.Array
+  vertex_mask: jax.Array
+  num_vertices: jax.Array
+  edge_nbr: jax.Array
+  edge_rest: jax.Array
+  edge_mask: jax.Array
+  bend_nbr: jax.Array
+  bend_rest: jax.Array
+  bend_mask: jax.Array
+  exclude_nbr: jax.Array
+  edges: jax.Array
+  edge_list_mask: jax.Array
+  faces: jax.Array
+  face_mask: jax.Array
+  params: SimParams
+  cell_capacity: int = struct.field(pytree_node=False, default=8)
+  neighbour_capacity: int = struct.field(pytree_node=False, default=16)
+  hash_size: int = struct.field(pytree_node=False, default=4096)
+
+  @property
+  def vertex_capacity(self) -> int:
+    return self.rest_positions.shape[-2]
+
+
+def _validate_mesh(vertices, faces):
+  vertices = np.asarray(vertices)
+  faces = np.asarray(faces)
+  if vertices.ndim != 2 or vertices.shape[1] != 3 or vertices.shape[0] < 3:
+    raise ValueError(f"build_model: vertices must have shape [V>=3, 3], got {vertices.shape}")
+  if faces.ndim != 2 or faces.shape[1] != 3 or faces.shape[0] < 1:
+    raise ValueError(f"build_model: faces must have shape [F>=1, 3], got {faces.shape}")
+  if not np.all(np.isfinite(vertices)):
+    raise ValueError("build_model: vertices contain NaN or inf")
+  if not np.issubdtype(faces.dtype, np.integer):
+    raise ValueError(f"build_model: faces must be integers, got {faces.dtype}")
+  if faces.min() < 0 or faces.max() >= vertices.shape[0]:
+    raise ValueError(
+        f"build_model: face indices must be in [0, {vertices.shape[0]}), got "
+        f"[{faces.min()}, {faces.max()}]")
+  if np.any((faces[:, 0] == faces[:, 1]) | (faces[:, 1] == faces[:, 2]) | (faces[:, 0] == faces[:, 2])):
+    raise ValueError("build_model: faces with repeated vertex ids")
+  v = vertices.astype(np.float64)
+  area = 0.5 * np.linalg.norm(
+      np.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]]), axis=1)
+  if np.any(area <= 1e-12):
+    raise ValueError(f"build_model: {int(np.sum(area <= 1e-12))} zero-area faces")
+  used = np.zeros(vertices.shape[0], bool)
+  used[faces.ravel()] = True
+  if not used.all():
+    raise ValueError(f"build_model: {int((~used).sum())} vertices belong to no face")
+  return v, faces.astype(np.int64), area
+
+
+def _pad_lists(lists, num_rows, width, fill_self):
+  """Python lists of ints -> int32 [num_rows, width] (self id or -1 padding) and mask."""
+  out = np.empty((num_rows, width), np.int32)
+  mask = np.zeros((num_rows, width), bool)
+  for i in range(num_rows):
+    out[i] = i if fill_self else -1
+    row = lists[i] if i < len(lists) else ()
+    out[i, :len(row)] = row
+    mask[i, :len(row)] = True
+  return out, mask
+
+
+def mesh_edges(faces: np.ndarray) -> np.ndarray:
+  """int [E, 2] unique undirected edges (i < j) of a triangle list."""
+  e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+  e = np.sort(e, axis=1)
+  return np.unique(e, axis=0)
+
+
+def build_model(vertices, faces, params: SimParams | None = None, *,
+                vertex_capacity: int | None = None, edge_valence: int | None = None,
+                bend_valence: int | None = None, exclude_valence: int | None = None,
+                edge_capacity: int | None = None, face_capacity: int | None = None,
+                cell_capacity: int | None = None, neighbour_capacity: int | None = None,
+                capacity_factor: float = 1.25) -> ClothModel:
+  """Builds a `ClothModel` from a triangle mesh (host side, NumPy).
+
+  Args:
+    vertices: float [V, 3] rest positions, metres.
+    faces: int [F, 3].
+    params: SimParams (defaults if None).
+    vertex_capacity ... face_capacity: pad to these sizes (default: the mesh's own).
+    cell_capacity, neighbour_capacity: self-collision capacities; default: the occupancy
+      measured on the rest mesh x `capacity_factor` (jax-md style; a fold raises the
+      occupancy, which sets an overflow bit: see `driver.rollout_with_retry`).
+  Returns:
+    ClothModel (unbatched).
+  Raises:
+    ValueError naming the problem for a bad mesh, bad params or too small a capacity.
+  """
+  params = (params or SimParams()).validate()
+  v, f, area = _validate_mesh(vertices, faces)
+  nv = v.shape[0]
+  cap = nv if vertex_capacity is None else int(vertex_capacity)
+  if cap < nv:
+    raise ValueError(f"build_model: vertex_capacity {cap} < number of vertices {nv}")
+
+  mass = np.zeros(cap)
+  np.add.at(mass, f.ravel(), np.repeat(area / 3.0, 3) * float(params.density))
+  inv_mass = np.where(mass > 0, 1.0 / np.maximum(mass, 1e-30), 0.0)
+
+  edges = mesh_edges(f)
+  adj = [[] for _ in range(nv)]
+  for a, b in edges:
+    adj[a].append(int(b))
+    adj[b].append(int(a))
+  bend_pairs = bending.bending_pairs(f)
+  badj = [[] for _ in range(nv)]
+  for a, b in bend_pairs:
+    badj[a].append(int(b))
+    badj[b].append(int(a))
+  excl = collision.exclusion_lists(adj, rings=2)
+
+  def width(lists, given, name):
+    need = max(1, max(len(r) for r in lists))
+    if given is None:
+      return need
+    if given < need:
+      raise ValueError(f"build_model: {name} {given} < needed {need}")
+    return int(given)
+
+  ke = width(adj, edge_valence, "edge_valence")
+  kb = width(badj, bend_valence, "bend_valence")
+  kx = width(excl, exclude_valence, "exclude_valence")
+  edge_nbr, edge_mask = _pad_lists(adj, cap, ke, True)
+  bend_nbr, bend_mask = _pad_lists(badj, cap, kb, True)
+  exclude_nbr, _ = _pad_lists(excl, cap, kx, False)
+
+  pos = np.zeros((cap, 3))
+  pos[:nv] = v
+  edge_rest = np.linalg.norm(pos[edge_nbr] - pos[:, None, :], axis=-1) * edge_mask
+  bend_rest = np.linalg.norm(pos[bend_nbr] - pos[:, None, :], axis=-1) * bend_mask
+
+  ecap = len(edges) if edge_capacity is None else int(edge_capacity)
+  fcap = len(f) if face_capacity is None else int(face_capacity)
+  if ecap < len(edges) or fcap < len(f):
+    raise ValueError(f"build_model: edge/face capacity ({ecap}, {fcap}) < mesh "
+                     f"({len(edges)}, {len(f)})")
+  edges_p = np.zeros((ecap, 2), np.int32)
+  edges_p[:len(edges)] = edges
+  faces_p = np.zeros((fcap, 3), np.int32)
+  faces_p[:len(f)] = f
+
+  if float(params.collision_distance) > 1.5 * float(np.median(
+      np.linalg.norm(v[edges[:, 0]] - v[edges[:, 1]], axis=1))):
+    raise ValueError(
+        f"build_model: collision_distance {float(params.collision_distance):.4g} m is much "
+        f"larger than the median rest edge length; pairs would collide at rest")
+
+  vertex_mask = np.zeros(cap, bool)
+  vertex_mask[:nv] = True
+  cutoff = float(params.collision_distance) + float(params.collision_skin)
+  hash_size = collision.hash_size_for(cap)
+  occ_cell, occ_nbr = collision.measure_occupancy(pos[:nv], cutoff, hash_size,
+                                                  exclude_nbr[:nv])
+  cell_cap = int(cell_capacity) if cell_capacity else max(2, int(np.ceil(occ_cell * capacity_factor)))
+  nbr_cap = int(neighbour_capacity) if neighbour_capacity else max(
+      4, int(np.ceil(occ_nbr * capacity_factor)))
+
+  f32 = lambda a: jnp.asarray(a, jnp.float32)
+  return ClothModel(
+      rest_positions=f32(pos), inv_mass=f32(inv_mass), vertex_mask=jnp.asarray(vertex_mask),
+      num_vertices=jnp.asarray(nv, jnp.int32),
+      edge_nbr=jnp.asarray(edge_nbr), edge_rest=f32(edge_rest), edge_mask=jnp.asarray(edge_mask),
+      bend_nbr=jnp.asarray(bend_nbr), bend_rest=f32(bend_rest), bend_mask=jnp.asarray(bend_mask),
+      exclude_nbr=jnp.asarray(exclude_nbr),
+      edges=jnp.asarray(edges_p), edge_list_mask=jnp.asarray(np.arange(ecap) < len(edges)),
+      faces=jnp.asarray(faces_p), face_mask=jnp.asarray(np.arange(fcap) < len(f)),
+      params=jax.tree.map(f32, params),
+      cell_capacity=cell_cap, neighbour_capacity=nbr_cap, hash_size=hash_size)
+
+
+def _mesh_of(item):
+  if hasattr(item, "vertices") and hasattr(item, "faces"):
+    return np.asarray(item.vertices), np.asarray(item.faces)
+  vertices, faces = item
+  return np.asarray(vertices), np.asarray(faces)
+
+
+def build_batch(meshes: Sequence, params: SimParams | None = None, *,
+                capacity_factor: float = 1.25, **capacities) -> tuple[ClothModel, np.ndarray]:
+  """Pads a list of garments (or (vertices, faces) pairs) to one capacity and stacks them.
+
+  Returns:
+    (model with a leading batch axis B on every array leaf, vertex_mask bool [B, V]).
+    `jax.vmap(rollout, in_axes=(0, 0, None or 0))` then simulates all of them.
+  """
+  if len(meshes) == 0:
+    raise ValueError("build_batch: empty list of meshes")
+  params = params or SimParams()
+  singles = [build_model(*_mesh_of(m), params, capacity_factor=capacity_factor) for m in meshes]
+  caps = dict(
+      vertex_capacity=max(m.rest_positions.shape[0] for m in singles),
+      edge_valence=max(m.edge_nbr.shape[1] for m in singles),
+      bend_valence=max(m.bend_nbr.shape[1] for m in singles),
+      exclude_valence=max(m.exclude_nbr.shape[1] for m in singles),
+      edge_capacity=max(m.edges.shape[0] for m in singles),
+      face_capacity=max(m.faces.shape[0] for m in singles),
+      cell_capacity=max(m.cell_capacity for m in singles),
+      neighbour_capacity=max(m.neighbour_capacity for m in singles))
+  caps.update({k: v for k, v in capacities.items() if v is not None})
+  padded = [build_model(*_mesh_of(m), params, **caps) for m in meshes]
+  model = stack_models(padded)
+  return model, np.asarray(model.vertex_mask)
+
+
+def stack_models(models: Sequence[ClothModel]) -> ClothModel:
+  """Stacks models of identical capacities along a new leading batch axis."""
+  statics = {(m.cell_capacity, m.neighbour_capacity, m.hash_size) for m in models}
+  if len(statics) != 1:
+    raise ValueError(f"stack_models: models differ in static capacities {statics}")
+  return jax.tree.map(lambda *xs: jnp.stack(xs), *models)
+
+
+def with_capacity(model: ClothModel, *, cell_capacity: int | None = None,
+                  neighbour_capacity: int | None = None) -> ClothModel:
+  """Returns the model with larger self-collision capacities (recompiles its users)."""
+  return model.replace(cell_capacity=int(cell_capacity or model.cell_capacity),
+                       neighbour_capacity=int(neighbour_capacity or model.neighbour_capacity))

@@ -1,0 +1,106 @@
+"""`ClothState` (what changes during a rollout), `Control`, `init`, and the error bits."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+NUM_GRIPPERS = 2
+
+# Bits of `ClothState.error_bits` (OR-ed over the rollout; the host checks them).
+CELL_OVERFLOW = 1 << 0       # a spatial-hash bucket held more than cell_capacity vertices
+NONFINITE = 1 << 1           # NaN/inf positions, or a speed above max_speed (instability)
+NEIGHBOUR_OVERFLOW = 1 << 2  # a vertex had more than neighbour_capacity collision candidates
+SKIN_EXCEEDED = 1 << 3       # a vertex moved more than skin/2 between neighbour rebuilds
+OVERFLOW_BITS = CELL_OVERFLOW | NEIGHBOUR_OVERFLOW
+ERROR_NAMES = {CELL_OVERFLOW: "cell_overflow", NONFINITE: "nonfinite_or_unstable",
+               NEIGHBOUR_OVERFLOW: "neighbour_overflow", SKIN_EXCEEDED: "skin_exceeded"}
+
+
+@struct.dataclass
+class Control:
+  """Per-step gripper command (add a leading [T] axis for `rollout`).
+
+  Attributes:
+    gripper_pos: float32 [G, 3], the gripper position at the end of the step (m); during
+      the step it moves linearly from the previous command.
+    gripper_on: bool [G]. On a rising edge the gripper grabs the free vertices within
+      `params.grasp_radius` of `gripper_pos` and drives them kinematically keeping their
+      offsets; on a falling edge it releases them to the dynamics.
+  """
+
+  gripper_pos: jax.Array
+  gripper_on: jax.Array
+
+
+@struct.dataclass
+class ClothState:
+  """Dynamic state of one cloth.
+
+  Attributes:
+    positions: float32 [V, 3] (m).
+    velocities: float32 [V, 3] (m/s).
+    grasp_owner: int32 [V], the gripper holding each vertex, -1 when free.
+    grasp_offset: float32 [V, 3], vertex position minus gripper position when grabbed.
+    gripper_pos: float32 [G, 3], the last commanded gripper positions.
+    gripper_on: bool [G], the last commanded gripper states.
+    error_bits: int32 [], OR of the bits above since `init`.
+    max_cell_occupancy: int32 [], largest hash-bucket occupancy seen (collision buffer use).
+    max_neighbours: int32 [], largest candidate count of a vertex seen.
+    time: float32 [] simulated seconds.
+  """
+
+  positions: jax.Array
+  velocities: jax.Array
+  grasp_owner: jax.Array
+  grasp_offset: jax.Array
+  gripper_pos: jax.Array
+  gripper_on: jax.Array
+  error_bits: jax.Array
+  max_cell_occupancy: jax.Array
+  max_neighbours: jax.Array
+  time: jax.Array
+
+
+def init(model, positions=None, velocities=None, num_grippers: int = NUM_GRIPPERS) -> ClothState:
+  """Initial state of an unbatched model: at rest at `positions` (default: rest shape).
+
+  Args:
+    model: ClothModel (unbatched; vmap `init` for a batch).
+    positions: float [n, 3] with n <= vertex capacity; rows past n keep the rest (padding)
+      positions.
+    velocities: float [n, 3] or None (zero).
+  """
+  cap = model.rest_positions.shape[-2]
+  x = model.rest_positions
+  if positions is not None:
+    positions = jnp.asarray(positions, jnp.float32)
+    if positions.ndim != 2 or positions.shape[-1] != 3 or positions.shape[0] > cap:
+      raise ValueError(f"init: positions must be [n <= {cap}, 3], got {positions.shape}")
+    x = x.at[:positions.shape[0]].set(positions)
+  v = jnp.zeros_like(x)
+  if velocities is not None:
+    velocities = jnp.asarray(velocities, jnp.float32)
+    if velocities.ndim != 2 or velocities.shape[-1] != 3 or velocities.shape[0] > cap:
+      raise ValueError(f"init: velocities must be [n <= {cap}, 3], got {velocities.shape}")
+    v = v.at[:velocities.shape[0]].set(velocities)
+  return ClothState(
+      positions=x, velocities=v,
+      grasp_owner=jnp.full((cap,), -1, jnp.int32), grasp_offset=jnp.zeros_like(x),
+      gripper_pos=jnp.zeros((num_grippers, 3), jnp.float32),
+      gripper_on=jnp.zeros((num_grippers,), bool),
+      error_bits=jnp.zeros((), jnp.int32), max_cell_occupancy=jnp.zeros((), jnp.int32),
+      max_neighbours=jnp.zeros((), jnp.int32), time=jnp.zeros((), jnp.float32))
+
+
+def check_overflow(state: ClothState) -> np.ndarray:
+  """Host side: bool (per garment for a batch) - did a collision buffer overflow?"""
+  return (np.asarray(state.error_bits) & OVERFLOW_BITS) != 0
+
+
+def describe_errors(bits) -> list[str]:
+  """Names of the error bits set in an int (host side)."""
+  bits = int(bits)
+  return [name for bit, name in ERROR_NAMES.items() if bits & bit]

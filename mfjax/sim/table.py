@@ -1,0 +1,35 @@
+"""The table: the plane z = table_height, no vertex below it, Coulomb friction.
+
+Position-based friction (Macklin et al. 2014): the tangential displacement of a touching
+vertex over the substep is cancelled while it is below mu_s times the penetration depth
+(static), else shortened by mu_k times the depth (kinetic). A vertex resting under gravity
+penetrates g h^2 per substep, so the kinetic branch decelerates it by mu_k g: Coulomb.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from mfjax.sim.stretch import safe_norm
+
+
+def table_contact(x: jax.Array, x0: jax.Array, w: jax.Array, height, mu_static,
+                  mu_kinetic) -> jax.Array:
+  """Projects free vertices above the table and applies friction.
+
+  Args:
+    x: float32 [V, 3] positions after the other constraints; x0: float32 [V, 3] positions
+      at the start of the substep; w: float32 [V] inverse masses (0: not moved).
+  Returns:
+    float32 [V, 3] corrected positions.
+  """
+  pen = height - x[:, 2]
+  touching = (pen > 0.0) & (w > 0.0)
+  dxy = x[:, :2] - x0[:, :2]
+  t = safe_norm(dxy)
+  static = t < mu_static * pen
+  keep = jnp.where(static, 0.0, 1.0 - jnp.minimum(1.0, mu_kinetic * pen / t))
+  xy = jnp.where(touching[:, None], x0[:, :2] + keep[:, None] * dxy, x[:, :2])
+  z = jnp.where(touching, height, x[:, 2])
+  return jnp.concatenate([xy, z[:, None]], axis=1)
