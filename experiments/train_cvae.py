@@ -1,0 +1,152 @@
+"""Train / evaluate the trajectory CVAE.
+
+  python -m experiments.train_cvae --data DIR --workdir DIR [--steps N] [--batch-size B]
+  python -m experiments.train_cvae --data DIR --workdir DIR --eval-only
+  python -m experiments.train_cvae --export-embeddings FILE.npz   # for machines without
+                                                                  # the MiniLM weights
+
+Runs data-parallel over every local device (batch sharded, parameters replicated);
+restarts from the latest checkpoint in --workdir with the same data order. Writes
+WORKDIR/config.json, checkpoints/, metrics.jsonl, cvae.safetensors + cvae.json and (after
+training, unless --no-eval) eval.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from mfjax.models.pointnet2 import SALevel
+from mfjax.models.trajectory_cvae import CVAEConfig
+
+PRESETS = {
+    # ~2.8M parameters (11 MB float32): the shipped model.
+    "base": CVAEConfig(),
+    "small": CVAEConfig(d_model=128, enc_layers=2, dec_layers=2, latent_dim=32,
+                        head_mlp=(128, 128)),
+    # Attention across all 2048 points instead of 512 tokens.
+    "base-allpoints": CVAEConfig(num_tokens=0),
+    # For tests and CPU smoke runs (N = 256).
+    "tiny": CVAEConfig(num_points=256, lang_dim=16, latent_dim=8, d_model=32, num_heads=2,
+                       enc_layers=1, dec_layers=1, num_tokens=64,
+                       sa_levels=(SALevel(64, 0.2, 8, (16, 32)), SALevel(16, 0.4, 8, (32, 32))),
+                       global_mlp=(32, 64), fp_mlps=((32,), (32,), (32,)), head_mlp=(32,)),
+}
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--data", help="dataset root (mfjax.dataset format)")
+    p.add_argument("--workdir", help="run directory (checkpoints, metrics, config)")
+    p.add_argument("--steps", type=int, default=4000)
+    p.add_argument("--batch-size", type=int, default=32, help="global batch size")
+    p.add_argument("--lr", type=float, default=6e-4)
+    p.add_argument("--warmup-steps", type=int, default=200)
+    p.add_argument("--decay", default="cosine", choices=["cosine", "step", "constant"])
+    p.add_argument("--weight-decay", type=float, default=0.01)
+    p.add_argument("--clip-norm", type=float, default=5.0)
+    p.add_argument("--beta", type=float, default=0.01, help="KL weight")
+    p.add_argument("--chamfer-weight", type=float, default=0.0)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--save-every", type=int, default=500)
+    p.add_argument("--log-every", type=int, default=50)
+    p.add_argument("--no-augment", action="store_true", help="turn every augmentation off")
+    p.add_argument("--no-paraphrase", action="store_true",
+                   help="train on each record's own text only")
+    p.add_argument("--model", default="base", choices=sorted(PRESETS))
+    p.add_argument("--model-override", default="{}",
+                   help='JSON dict of CVAEConfig fields, e.g. \'{"dtype": "bfloat16"}\'')
+    p.add_argument("--embeddings", help=".npz of precomputed text embeddings (texts, "
+                                        "embeddings); default: MiniLM")
+    p.add_argument("--export-embeddings", help="write the embeddings of every seen and "
+                                               "unseen phrasing (+ --data texts) and exit")
+    p.add_argument("--eval-only", action="store_true")
+    p.add_argument("--no-eval", action="store_true")
+    p.add_argument("--eval-split", default="test")
+    p.add_argument("--eval-z-scale", type=float, default=1.0)
+    p.add_argument("--eval-max-records", type=int)
+    p.add_argument("--export-dtype", default="float32", choices=["float32", "bfloat16"])
+    p.add_argument("--no-progress", action="store_true")
+    return p.parse_args(argv)
+
+
+def model_config(args) -> CVAEConfig:
+    cfg = PRESETS[args.model]
+    over = json.loads(args.model_override)
+    if over:
+        d = cfg.to_dict()
+        d.update(over)
+        cfg = CVAEConfig.from_dict(d)
+    return cfg
+
+
+def train_config(args):
+    from mfjax.training.cvae import TrainConfig
+    tc = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr,
+                     warmup_steps=args.warmup_steps, decay=args.decay,
+                     weight_decay=args.weight_decay, clip_norm=args.clip_norm,
+                     beta_kl=args.beta, chamfer_weight=args.chamfer_weight, seed=args.seed,
+                     save_every=args.save_every, log_every=args.log_every,
+                     paraphrase=not args.no_paraphrase)
+    if args.no_augment:
+        tc = dataclasses.replace(tc, start_frame_prob=0.0, occlusion_prob=0.0,
+                                 rotation_deg=0.0, height_scale=(1.0, 1.0))
+    return tc
+
+
+def export_embeddings(path: str, data: str | None) -> None:
+    from mfjax.language import TASK_IDS, all_phrasings
+    from mfjax.training.cvae import default_text_encoder
+    texts = [t for task in TASK_IDS for split in ("seen", "unseen")
+             for t in all_phrasings(task, split)]
+    if data:
+        from mfjax.dataset import TrajectoryDataset
+        texts += TrajectoryDataset(data, "all").text.tolist()
+    texts = list(dict.fromkeys(texts))
+    enc = default_text_encoder()
+    emb = np.asarray(enc.encode(texts), np.float32)
+    np.savez(path, texts=np.asarray(texts), embeddings=emb)
+    print(json.dumps({"wrote": path, "texts": len(texts), "dim": emb.shape[1],
+                      "encoder": enc.name}))
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    if args.export_embeddings:
+        export_embeddings(args.export_embeddings, args.data)
+        return 0
+    if not args.data or not args.workdir:
+        print("--data and --workdir are required", file=sys.stderr)
+        return 2
+    from mfjax.models import checkpoint as model_ckpt
+    from mfjax.training import cvae
+    encoder = cvae.default_text_encoder(args.embeddings)
+    workdir = Path(args.workdir)
+    if args.eval_only:
+        params, mc = model_ckpt.load_cvae(workdir / "cvae")
+    else:
+        mc = model_config(args)
+        state = cvae.train(args.data, workdir, mc, train_config(args), encoder=encoder,
+                           progress=not args.no_progress)
+        params = state.params
+        if args.export_dtype != "float32":
+            model_ckpt.save_params(workdir / f"cvae_{args.export_dtype}", params, mc,
+                                   dtype=args.export_dtype,
+                                   metadata={"steps": int(state.step)})
+    if args.no_eval:
+        return 0
+    res = cvae.evaluate(params, mc, args.data, encoder, split=args.eval_split,
+                        z_scale=args.eval_z_scale, max_records=args.eval_max_records)
+    (workdir / "eval.json").write_text(json.dumps(res, indent=2))
+    print(json.dumps(res["overall"] | {"by_phrasing": res["by_phrasing"],
+                                        "still_baseline": res["still_baseline"]}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
