@@ -65,51 +65,51 @@ SUBTYPE_PROBS = {
 }
 
 _DEG = np.pi / 180.0
-# Uniform ranges per subtype. A "*" entry is relative: hem_width and shoulder_width are
-# fractions of chest_width, hip_width a fraction of waist_width.
+# Uniform ranges per subtype. hem_width and shoulder_width are drawn as fractions of
+# chest_width, hip_width as a fraction of waist_width (see _RELATIVE).
 _RANGES = {
     "tank-top": dict(
         body_length=(0.56, 0.72), chest_width=(0.40, 0.54), hem_width=(0.95, 1.12),
-        shoulder_width=(0.26, 0.36), shoulder_drop=(0.01, 0.04), neck_width=(0.15, 0.21),
+        shoulder_width=(0.56, 0.72), shoulder_drop=(0.01, 0.04), neck_width=(0.15, 0.21),
         neck_depth=(0.08, 0.18), neck_v=(0.0, 0.3), armhole_depth=(0.20, 0.28),
         waist_shaping=(0.0, 0.02), hem_curve=(0.0, 0.02)),
     "vest": dict(
         body_length=(0.52, 0.66), chest_width=(0.44, 0.58), hem_width=(0.92, 1.02),
-        shoulder_width=(0.34, 0.44), shoulder_drop=(0.02, 0.05), neck_width=(0.16, 0.22),
+        shoulder_width=(0.68, 0.82), shoulder_drop=(0.02, 0.05), neck_width=(0.16, 0.22),
         neck_depth=(0.12, 0.25), neck_v=(0.6, 1.0), armhole_depth=(0.18, 0.26),
         waist_shaping=(0.0, 0.01), hem_curve=(0.0, 0.01)),
     "sleeveless-dress": dict(
         body_length=(0.85, 1.15), chest_width=(0.38, 0.50), hem_width=(1.2, 1.7),
-        shoulder_width=(0.26, 0.36), shoulder_drop=(0.01, 0.04), neck_width=(0.15, 0.21),
+        shoulder_width=(0.60, 0.76), shoulder_drop=(0.01, 0.04), neck_width=(0.15, 0.21),
         neck_depth=(0.07, 0.16), neck_v=(0.0, 0.5), armhole_depth=(0.18, 0.25),
         waist_shaping=(0.01, 0.04), hem_curve=(0.0, 0.05)),
     "t-shirt": dict(
         body_length=(0.62, 0.80), chest_width=(0.44, 0.60), hem_width=(0.95, 1.05),
-        shoulder_width=(0.88, 1.0), shoulder_drop=(0.03, 0.06), neck_width=(0.16, 0.22),
+        shoulder_width=(0.88, 1.0), shoulder_drop=(0.02, 0.045), neck_width=(0.16, 0.22),
         neck_depth=(0.06, 0.12), neck_v=(0.0, 0.4), waist_shaping=(0.0, 0.01),
         hem_curve=(0.0, 0.02), sleeve_length=(0.16, 0.28), sleeve_angle=(10 * _DEG, 35 * _DEG),
         sleeve_width=(0.17, 0.24), cuff_width=(0.13, 0.20)),
     "short-sleeve-dress": dict(
         body_length=(0.85, 1.10), chest_width=(0.40, 0.52), hem_width=(1.15, 1.6),
-        shoulder_width=(0.85, 0.98), shoulder_drop=(0.03, 0.06), neck_width=(0.15, 0.21),
+        shoulder_width=(0.85, 0.98), shoulder_drop=(0.02, 0.045), neck_width=(0.15, 0.21),
         neck_depth=(0.06, 0.14), neck_v=(0.0, 0.5), waist_shaping=(0.01, 0.04),
         hem_curve=(0.0, 0.05), sleeve_length=(0.10, 0.22), sleeve_angle=(15 * _DEG, 40 * _DEG),
         sleeve_width=(0.15, 0.21), cuff_width=(0.12, 0.18)),
     "shirt": dict(
         body_length=(0.70, 0.84), chest_width=(0.48, 0.62), hem_width=(0.95, 1.02),
-        shoulder_width=(0.88, 1.0), shoulder_drop=(0.03, 0.06), neck_width=(0.14, 0.19),
+        shoulder_width=(0.88, 1.0), shoulder_drop=(0.02, 0.045), neck_width=(0.14, 0.19),
         neck_depth=(0.04, 0.09), neck_v=(0.0, 0.2), waist_shaping=(0.0, 0.01),
         hem_curve=(0.0, 0.03), sleeve_length=(0.55, 0.68), sleeve_angle=(30 * _DEG, 55 * _DEG),
         sleeve_width=(0.15, 0.20), cuff_width=(0.09, 0.13)),
     "sweater": dict(
         body_length=(0.60, 0.72), chest_width=(0.48, 0.62), hem_width=(0.88, 0.98),
-        shoulder_width=(0.88, 1.0), shoulder_drop=(0.03, 0.06), neck_width=(0.15, 0.20),
+        shoulder_width=(0.88, 1.0), shoulder_drop=(0.02, 0.045), neck_width=(0.15, 0.20),
         neck_depth=(0.06, 0.12), neck_v=(0.0, 0.3), waist_shaping=(0.0, 0.01),
         hem_curve=(0.0, 0.01), sleeve_length=(0.52, 0.64), sleeve_angle=(30 * _DEG, 55 * _DEG),
         sleeve_width=(0.15, 0.21), cuff_width=(0.08, 0.12)),
     "shorts": dict(
         waist_width=(0.34, 0.46), hip_width=(1.05, 1.2), rise=(0.24, 0.32),
-        inseam=(0.06, 0.22), leg_opening=(0.22, 0.32), leg_angle=(15 * _DEG, 35 * _DEG)),
+        inseam=(0.10, 0.24), leg_opening=(0.22, 0.30), leg_angle=(15 * _DEG, 35 * _DEG)),
     "trousers": dict(
         waist_width=(0.32, 0.44), hip_width=(1.05, 1.18), rise=(0.22, 0.30),
         inseam=(0.66, 0.84), leg_opening=(0.16, 0.26), leg_angle=(4 * _DEG, 10 * _DEG)),
@@ -231,6 +231,8 @@ def _top_outline(category: str, g: dict) -> Outline:
     L, W, Wh = g["body_length"], g["chest_width"], g["hem_width"]
     sw, drop, nw, nd = g["shoulder_width"], g["shoulder_drop"], g["neck_width"], g["neck_depth"]
     hem_curve = g["hem_curve"]
+    if (sw - nw) / 2 < 0.03:
+        raise OutlineError("shoulder seam shorter than 3 cm")
     neck_pt = np.array([nw / 2, L])
     shoulder = np.array([sw / 2, L - drop])
     sleeved = category != "no-sleeve"
@@ -308,7 +310,7 @@ def _pants_outline(g: dict) -> Outline:
     top = R + g["inseam"] * np.cos(phi)
     crotch = np.array([0.0, top - R])
     inner = crotch + g["inseam"] * np.array([np.sin(phi), -np.cos(phi)])
-    psi = 0.6 * phi  # the cuff is roughly perpendicular to the (outward-leaning) leg axis
+    psi = 0.35 * phi  # the cuff is roughly perpendicular to the (outward-leaning) leg axis
     outer = inner + g["leg_opening"] * np.array([np.cos(psi), np.sin(psi)])
     hip = np.array([H / 2, top - 0.65 * R])
     waist = np.array([Ww / 2, top])
