@@ -1,0 +1,1 @@
+"""Closed-loop control: turning model predictions into gripper actions."""

@@ -1,0 +1,385 @@
+"""From per-point contact predictions to one or two grasps: NMS, grouping, region masks.
+
+MetaFold runs the contact model with 160 latent samples, takes the heatmap peaks of each
+sample and keeps the contacts that most samples agree on. The steps, all with static
+shapes so that the whole selection is one jit-compiled function:
+
+1. `nms`: per sample, the top 10 % of the heatmap (inside the region mask); a point
+   survives if no higher-ranked top point lies within `nms_radius` (normalised units)
+   and at least `nms_min_neighbors` other top points do (isolated spikes are noise).
+   The best `num_grippers` survivors of each sample become candidates (masks mark
+   empty slots).
+2. `greedy_group`: candidates in order (sample 0 first, best peak first) join the first
+   group whose seed lies within `group_position_threshold` in position and
+   `group_direction_threshold` in direction (Euclidean distance of unit vectors);
+   otherwise they start a new group (MetaFold's thresholds 0.5 and 1.0).
+3. `pick_groups`: the largest group, and for a two-gripper stage the largest other group
+   whose mean lies farther than `min_separation` from the first. As in the paper, the
+   output contact is the member nearest the group mean, with that member's direction;
+   the group size is the confidence.
+
+Region masks (`lower_half_mask`, `keep_grasp_mask`) restrict where contacts may be
+chosen, and `select_without_model` is the paper's "w/o MF" ablation: random points
+among those that move most in P' - P, grouped the same way.
+
+Positions given to these functions are in world units (metres); the thresholds are in
+the normalised frame of `geometry.normalize_cloud` (centroid at 0, largest radius 1),
+as in MetaFold.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from mfjax import geometry
+from mfjax.models import contact_cvae
+from mfjax.models.contact_cvae import ContactConfig
+
+MAX_GRIPPERS = 2
+
+
+@dataclasses.dataclass(frozen=True)
+class SelectionConfig:
+    """Static settings of the contact selection (hashable: pass as a static argument).
+
+    Distances are in normalised units (cloud centred on its centroid, largest radius 1).
+    """
+
+    top_fraction: float = 0.1        # heatmap points considered per sample
+    nms_radius: float = 0.167        # local-maximum radius
+    nms_min_neighbors: int = 10      # top points required within nms_radius
+    group_position_threshold: float = 0.5
+    group_direction_threshold: float = 1.0   # |d_i - d_j| of unit vectors (1.0 = 60°)
+    min_separation: float = 0.3      # between the two contacts of a two-gripper stage
+    keep_radius: float = 0.2         # later steps of a stage: stay near the first grasp
+    motion_fraction: float = 0.1     # "w/o MF": sample among this most-moving fraction
+
+    def __post_init__(self):
+        if not 0.0 < self.top_fraction <= 1.0:
+            raise ValueError(f"SelectionConfig.top_fraction must be in (0, 1], got {self.top_fraction}")
+        if not 0.0 < self.motion_fraction <= 1.0:
+            raise ValueError(
+                f"SelectionConfig.motion_fraction must be in (0, 1], got {self.motion_fraction}")
+        for name in ("nms_radius", "group_position_threshold", "group_direction_threshold",
+                     "keep_radius"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"SelectionConfig.{name} must be > 0, got {getattr(self, name)}")
+        if self.nms_min_neighbors < 0 or self.min_separation < 0:
+            raise ValueError("SelectionConfig.nms_min_neighbors and min_separation must be >= 0")
+
+
+@struct.dataclass
+class Contacts:
+    """The chosen grasps of one call (slot g drives gripper g).
+
+    Attributes:
+      position: float32 [2, 3], world units; the cloud point chosen as the contact.
+      direction: float32 [2, 3], unit motion direction (zero in invalid slots).
+      vertex_index: int32 [2], index into the input cloud (-1 in invalid slots).
+      confidence: int32 [2], the size of the contact's group (0 in invalid slots).
+      valid: bool [2]; slot 1 is invalid for a one-gripper stage, and any slot is invalid
+        when no candidate survived.
+      group_mean: float32 [2, 3], world units; the mean of the group's members.
+    """
+
+    position: jax.Array
+    direction: jax.Array
+    vertex_index: jax.Array
+    confidence: jax.Array
+    valid: jax.Array
+    group_mean: jax.Array
+
+
+def _num_top(num_points: int, fraction: float) -> int:
+    return max(1, min(num_points, int(math.ceil(fraction * num_points))))
+
+
+def nms(points: jax.Array, heat: jax.Array, mask: jax.Array, config: SelectionConfig,
+        capacity: int) -> tuple[jax.Array, jax.Array]:
+    """Heatmap peaks of one sample.
+
+    Args:
+      points: float [N, 3], normalised units.
+      heat: float [N], the predicted contact heatmap.
+      mask: bool [N], points allowed as contacts.
+      config: thresholds (`top_fraction`, `nms_radius`, `nms_min_neighbors`).
+      capacity: static number of peaks returned.
+
+    Returns:
+      (indices int32 [capacity] into the cloud, highest heat first, -1 where empty;
+       valid bool [capacity]).
+    """
+    n = points.shape[0]
+    k = _num_top(n, config.top_fraction)
+    score = jnp.where(mask, heat, -jnp.inf)
+    top_val, top_idx = geometry.top_k(score, k)  # descending; ties: lower index first
+    top_ok = jnp.isfinite(top_val)
+    p = points[top_idx]
+    d2 = geometry.pairwise_sq_dists_fast(p, p)
+    near = (d2 <= config.nms_radius ** 2) & top_ok[None, :] & top_ok[:, None]
+    near = near & ~jnp.eye(k, dtype=bool)
+    count = jnp.sum(near, axis=1)
+    # Sorted descending, so an earlier neighbour has at least this heat: a point is the
+    # local maximum when no earlier top point is near it (ties go to the earlier one).
+    earlier = jnp.arange(k)[None, :] < jnp.arange(k)[:, None]
+    is_max = ~jnp.any(near & earlier, axis=1)
+    keep = top_ok & is_max & (count >= config.nms_min_neighbors)
+    cap = min(capacity, k)
+    # The first `cap` kept entries in rank order.
+    rank_key = jnp.where(keep, -jnp.arange(k), -k - 1)
+    sel_key, sel = geometry.top_k(rank_key, cap)
+    ok = sel_key > -k - 1
+    idx = jnp.where(ok, top_idx[sel], -1).astype(jnp.int32)
+    if cap < capacity:
+        pad = capacity - cap
+        idx = jnp.concatenate([idx, jnp.full((pad,), -1, jnp.int32)])
+        ok = jnp.concatenate([ok, jnp.zeros((pad,), bool)])
+    return idx, ok
+
+
+def greedy_group(positions: jax.Array, directions: jax.Array, valid: jax.Array,
+                 position_threshold: float, direction_threshold: float
+                 ) -> tuple[jax.Array, jax.Array]:
+    """Greedy grouping of (position, direction) entries in their given order.
+
+    Entry i joins the first existing group whose seed j (an earlier entry) has
+    |p_i - p_j| <= position_threshold and |d_i - d_j| <= direction_threshold; with
+    none it seeds a new group. Invalid entries belong to no group.
+
+    Args:
+      positions: float [M, 3].
+      directions: float [M, 3].
+      valid: bool [M].
+      position_threshold, direction_threshold: static floats.
+
+    Returns:
+      (label int32 [M]: the seed index of each entry's group, M for invalid entries;
+       size int32 [M]: the number of members of the group seeded at j, 0 if j is no seed).
+    """
+    m = positions.shape[0]
+    compat = ((geometry.pairwise_sq_dists(positions, positions) <= position_threshold ** 2)
+              & (geometry.pairwise_sq_dists(directions, directions) <= direction_threshold ** 2)
+              & valid[:, None] & valid[None, :])
+    order = jnp.arange(m)
+
+    def body(i, is_seed):
+        joins = jnp.any(compat[i] & is_seed & (order < i))
+        return is_seed.at[i].set(valid[i] & ~joins)
+
+    is_seed = jax.lax.fori_loop(0, m, body, jnp.zeros((m,), bool))
+    # The first compatible seed; for a seed that is itself (no earlier one is compatible).
+    cand = compat & is_seed[None, :] & (order[None, :] <= order[:, None])
+    label = jnp.where(valid & jnp.any(cand, axis=1), jnp.argmax(cand, axis=1), m)
+    label = label.astype(jnp.int32)
+    size = jax.ops.segment_sum(valid.astype(jnp.int32), label, num_segments=m + 1)[:m]
+    return label, size
+
+
+def pick_groups(positions: jax.Array, directions: jax.Array, point_index: jax.Array,
+                label: jax.Array, size: jax.Array, num_grippers: int,
+                min_separation: float) -> dict[str, jax.Array]:
+    """The modal group(s) and their representative members.
+
+    Args:
+      positions: float [M, 3] (normalised units), directions float [M, 3],
+      point_index: int32 [M], cloud index of each entry.
+      label, size: from `greedy_group`.
+      num_grippers: static 1 or 2.
+      min_separation: the second group's mean must lie farther than this from the first's.
+
+    Returns:
+      dict of `entry` int32 [2] (chosen member, -1 if none), `valid` bool [2],
+      `size` int32 [2], `mean` float [2, 3] (normalised units).
+    """
+    m = positions.shape[0]
+    member = label < m
+    counts = jnp.maximum(size, 1).astype(positions.dtype)
+    sums = jax.ops.segment_sum(jnp.where(member[:, None], positions, 0.0), label,
+                               num_segments=m + 1)[:m]
+    means = sums / counts[:, None]
+
+    first = jnp.argmax(size)  # ties: the earlier seed
+    first_ok = size[first] > 0
+    far = jnp.sum((means - means[first]) ** 2, axis=-1) > min_separation ** 2
+    other_size = jnp.where(far & (jnp.arange(m) != first), size, 0)
+    second = jnp.argmax(other_size)
+    second_ok = first_ok & (other_size[second] > 0) & (num_grippers >= 2)
+    groups = jnp.stack([first, second])
+    ok = jnp.stack([first_ok, second_ok])
+
+    def representative(g):
+        d2 = jnp.sum((positions - means[g]) ** 2, axis=-1)
+        d2 = jnp.where(label == g, d2, jnp.inf)
+        return jnp.argmin(d2).astype(jnp.int32)
+
+    entry = jax.vmap(representative)(groups)
+    entry = jnp.where(ok, entry, -1)
+    return {
+        "entry": entry,
+        "valid": ok,
+        "size": jnp.where(ok, size[groups], 0).astype(jnp.int32),
+        "mean": jnp.where(ok[:, None], means[groups], 0.0),
+    }
+
+
+def select_from_predictions(points: jax.Array, heat: jax.Array, direction: jax.Array,
+                            region_mask: jax.Array, num_grippers: int,
+                            config: SelectionConfig = SelectionConfig()) -> Contacts:
+    """Contacts from an ensemble of per-point predictions.
+
+    Args:
+      points: float [N, 3], world units (the current observation P).
+      heat: float [S, N], per-sample contact heatmaps.
+      direction: float [S, N, 3], per-sample unit motion directions.
+      region_mask: bool [N], points allowed as contacts.
+      num_grippers: static 1 or 2.
+      config: `SelectionConfig`.
+
+    Returns:
+      `Contacts` in world units.
+    """
+    _check_grippers(num_grippers)
+    s, n = heat.shape
+    if points.shape != (n, 3) or direction.shape != (s, n, 3) or region_mask.shape != (n,):
+        raise ValueError(
+            f"select_from_predictions: shapes points {points.shape}, heat {heat.shape}, "
+            f"direction {direction.shape}, region_mask {region_mask.shape} disagree "
+            f"(want [N,3], [S,N], [S,N,3], [N])")
+    pts_n, centre, scale = geometry.normalize_cloud(points)
+    idx, ok = jax.vmap(lambda h: nms(pts_n, h, region_mask, config, num_grippers))(heat)
+    safe = jnp.maximum(idx, 0)
+    dirs = jnp.take_along_axis(direction, safe[:, :, None], axis=1)  # [S, G, 3]
+    return _group_and_pick(points, pts_n, centre, scale, safe.reshape(-1),
+                           dirs.reshape(-1, 3), ok.reshape(-1), num_grippers, config)
+
+
+def _group_and_pick(points, pts_n, centre, scale, point_index, dirs, ok, num_grippers,
+                    config):
+    dirs = geometry.safe_normalize(dirs)
+    pos = pts_n[point_index]
+    label, size = greedy_group(pos, dirs, ok, config.group_position_threshold,
+                               config.group_direction_threshold)
+    pick = pick_groups(pos, dirs, point_index, label, size, num_grippers,
+                       config.min_separation)
+    entry = jnp.maximum(pick["entry"], 0)
+    valid = pick["valid"]
+    vidx = jnp.where(valid, point_index[entry], -1).astype(jnp.int32)
+    position = jnp.where(valid[:, None], points[jnp.maximum(vidx, 0)], 0.0)
+    contacts = Contacts(
+        position=position,
+        direction=jnp.where(valid[:, None], dirs[entry], 0.0),
+        vertex_index=vidx,
+        confidence=pick["size"],
+        valid=valid,
+        group_mean=jnp.where(valid[:, None], pick["mean"] * scale + centre, 0.0),
+    )
+    # Two contacts go to the grippers left to right (smaller x first), so that slot g
+    # keeps meaning the same hand from one re-plan to the next.
+    swap = valid[0] & valid[1] & (position[1, 0] < position[0, 0])
+    return jax.tree_util.tree_map(lambda a: jnp.where(swap, a[::-1], a), contacts)
+
+
+def select_contacts(params: Any, config: ContactConfig, points: jax.Array,
+                    target_points: jax.Array, key: jax.Array, num_grippers: int,
+                    region_mask: jax.Array, num_samples: int = 160,
+                    selection: SelectionConfig = SelectionConfig()) -> Contacts:
+    """The contact model's ensemble and the selection, one pure jit-able function.
+
+    The condition (PointNet++ features of P and P' - P) is computed once; the decoder
+    runs for `num_samples` latents drawn with `jax.random.split(key, num_samples)`.
+
+    Args:
+      params: contact-model parameters; config: its `ContactConfig` (static).
+      points: float [N, 3], world units (the observation P).
+      target_points: float [N, 3], world units (the planned P', same point order).
+      key: PRNG key of the ensemble (MetaFold used one fixed seed).
+      num_grippers: static 1 or 2.
+      region_mask: bool [N], points allowed as contacts (`lower_half_mask`,
+        `keep_grasp_mask`, or all True).
+      num_samples: static ensemble size.
+      selection: `SelectionConfig` (static).
+
+    Returns:
+      `Contacts` in world units.
+    """
+    inputs = contact_cvae.prepare_inputs(points, target_points, config)
+    keys = jax.random.split(key, num_samples)
+    heat, direction = contact_cvae.ensemble(params, config, inputs, keys)
+    return select_from_predictions(points, heat, direction, region_mask, num_grippers,
+                                   selection)
+
+
+def select_without_model(points: jax.Array, target_points: jax.Array, key: jax.Array,
+                         num_grippers: int, region_mask: jax.Array, num_samples: int = 160,
+                         config: SelectionConfig = SelectionConfig()) -> Contacts:
+    """The "w/o MF" ablation: random most-moving points, grouped like the model's.
+
+    Each of `num_samples` draws picks `num_grippers` points uniformly among the
+    `motion_fraction` of region points that move most in `target_points - points`;
+    the direction of an entry is its own normalised motion. Grouping and picking are
+    those of `select_from_predictions`.
+
+    Args:
+      points: float [N, 3], world units (P).
+      target_points: float [N, 3], world units (P', the same point order).
+      key: PRNG key.
+      num_grippers: static 1 or 2.
+      region_mask: bool [N].
+      num_samples: static number of draws.
+      config: `SelectionConfig`.
+
+    Returns:
+      `Contacts` in world units.
+    """
+    _check_grippers(num_grippers)
+    n = points.shape[0]
+    if target_points.shape != points.shape or region_mask.shape != (n,):
+        raise ValueError(
+            f"select_without_model: shapes points {points.shape}, target_points "
+            f"{target_points.shape}, region_mask {region_mask.shape} disagree")
+    pts_n, centre, scale = geometry.normalize_cloud(points)
+    motion = target_points - points
+    mag = jnp.where(region_mask, jnp.linalg.norm(motion, axis=-1), -jnp.inf)
+    k = _num_top(n, config.motion_fraction)
+    top_val, top_idx = geometry.top_k(mag, k)
+    logits = jnp.where(jnp.isfinite(top_val), 0.0, -jnp.inf)
+    keys = jax.random.split(key, num_samples)
+    picks = jax.vmap(lambda kk: jax.random.categorical(kk, logits, shape=(num_grippers,)))(keys)
+    ok = jnp.isfinite(top_val[picks]).reshape(-1) & (top_val[picks].reshape(-1) > 0)
+    point_index = top_idx[picks].reshape(-1)
+    return _group_and_pick(points, pts_n, centre, scale, point_index,
+                           motion[point_index], ok, num_grippers, config)
+
+
+def lower_half_mask(points: jax.Array, axis: int = 1) -> jax.Array:
+    """bool [N]: points in the lower (hem, -y) half of the garment's extent along `axis`.
+
+    The first grasp of a two-gripper (bottom-up) stage is restricted to it.
+    """
+    c = points[:, axis]
+    return c <= 0.5 * (jnp.min(c) + jnp.max(c))
+
+
+def keep_grasp_mask(points: jax.Array, previous: Contacts,
+                    config: SelectionConfig = SelectionConfig()) -> jax.Array:
+    """bool [N]: points within `keep_radius` (normalised) of a valid previous contact.
+
+    Later steps of a stage keep the grasp they started with. When no previous contact is
+    valid every point is allowed.
+    """
+    pts_n, centre, scale = geometry.normalize_cloud(points)
+    prev_n = (previous.position - centre) / scale
+    d2 = geometry.pairwise_sq_dists(pts_n, prev_n)  # [N, 2]
+    near = jnp.any((d2 <= config.keep_radius ** 2) & previous.valid[None, :], axis=1)
+    return jnp.where(jnp.any(previous.valid), near, jnp.ones_like(near))
+
+
+def _check_grippers(num_grippers: int) -> None:
+    if num_grippers not in (1, 2):
+        raise ValueError(f"num_grippers must be 1 or 2, got {num_grippers!r}")
