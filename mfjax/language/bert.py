@@ -75,7 +75,10 @@ class BertLayer(nn.Module):
 
     @nn.compact
     def __call__(self, x, bias):
-        """x: [B, L, H]; bias: [B, 1, 1, L] additive attention bias (0 or very negative)."""
+        """x: [B, L, H]; bias: [B, 1, 1, L] additive attention bias (0 or very negative).
+
+        Returns (x', None): the (carry, output) pair `nn.scan` expects.
+        """
         c = self.config
         dense = lambda n, name: nn.Dense(n, precision=self.precision, name=name)
         ln = lambda name: nn.LayerNorm(epsilon=c.layer_norm_eps, use_fast_variance=False,
@@ -94,7 +97,7 @@ class BertLayer(nn.Module):
         x = ln("attention_layernorm")(attn + x)
         inter = _activation(c.hidden_act)(dense(c.intermediate_size, "intermediate")(x))
         out = dense(h, "output")(inter)
-        return ln("output_layernorm")(out + x)
+        return ln("output_layernorm")(out + x), None
 
 
 class Bert(nn.Module):
@@ -120,8 +123,10 @@ class Bert(nn.Module):
         # The same additive mask as HF: (1 - mask) * finfo(float32).min.
         mask = attention_mask.astype(jnp.float32)[:, None, None, :]
         bias = (1.0 - mask) * jnp.finfo(jnp.float32).min
-        for i in range(c.num_layers):
-            x = BertLayer(c, self.precision, name=f"layer_{i}")(x, bias)
+        # One layer body scanned over stacked weights: one compile of the block, not six.
+        layers = nn.scan(BertLayer, variable_axes={"params": 0}, split_rngs={"params": True},
+                         in_axes=nn.broadcast, length=c.num_layers)
+        x, _ = layers(c, self.precision, name="layers")(x, bias)
         return x
 
 
@@ -159,9 +164,10 @@ def load_bert_params(weights: dict[str, np.ndarray], config: BertConfig) -> dict
                                                    (config.type_vocab_size, h))},
         "embeddings_layernorm": layernorm("embeddings.LayerNorm"),
     }
+    per_layer = []
     for n in range(config.num_layers):
         p = f"encoder.layer.{n}."
-        params[f"layer_{n}"] = {
+        per_layer.append({
             "query": dense(p + "attention.self.query", h, h),
             "key": dense(p + "attention.self.key", h, h),
             "value": dense(p + "attention.self.value", h, h),
@@ -170,5 +176,7 @@ def load_bert_params(weights: dict[str, np.ndarray], config: BertConfig) -> dict
             "intermediate": dense(p + "intermediate.dense", h, i_sz),
             "output": dense(p + "output.dense", i_sz, h),
             "output_layernorm": layernorm(p + "output.LayerNorm"),
-        }
+        })
+    # Stacked along a leading layer axis for the scanned block.
+    params["layers"] = jax.tree.map(lambda *xs: np.stack(xs), *per_layer)
     return {"params": params}

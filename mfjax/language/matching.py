@@ -176,10 +176,16 @@ def _split_before_after(clause: str) -> list[str]:
 def split_steps(text: str) -> list[str]:
     """Splits an instruction into step texts, in the order they are to be done."""
     text = _POLITE_RE.sub("", text.replace("\u2019", "'"))
-    pieces = [p for p in _SEPARATOR_RE.split(text) if p and p.strip()]
+    pieces, seps, pos = [], [], 0  # seps[i]: the separator before pieces[i]
+    for m in _SEPARATOR_RE.finditer(text):
+        pieces.append(text[pos:m.start()])
+        seps.append(None if pos == 0 else prev)
+        prev, pos = m.group(0).strip().lower(), m.end()
+    pieces.append(text[pos:])
+    seps.append(None if pos == 0 else prev)
     steps: list[str] = []
     pending_before: list[str] = []  # 'before X, Y' -> Y then X
-    for piece in pieces:
+    for piece, sep in zip(pieces, seps):
         piece = _strip_fillers(piece)
         lead = re.match(r"(before|after)\s+", piece, flags=re.I)
         if lead and lead.group(1).lower() == "before":
@@ -192,10 +198,10 @@ def split_steps(text: str) -> list[str]:
             if not _words(sub):
                 continue
             w = set(_words(sub))
-            # 'take the left sleeve and fold it in': the pronoun clause continues its
-            # antecedent's step.
-            if (steps and w & _PRONOUNS and not w & {"left", "right", "other"}
-                    and not w & _PART_WORDS):
+            # 'take the left sleeve and fold it in': a pronoun clause joined by a bare
+            # 'and' continues its antecedent's step.
+            if (steps and sep == "and" and w & _PRONOUNS
+                    and not w & {"left", "right", "other"} and not w & _PART_WORDS):
                 steps[-1] = steps[-1] + " and " + sub
                 continue
             steps.append(sub)
