@@ -89,6 +89,20 @@ def _package_version() -> str:
         return "unknown"
 
 
+def sentence_embedding(module: Bert, params, input_ids, attention_mask):
+    """BERT, mean pooling over the mask, L2 normalisation (sentence-transformers' recipe).
+
+    input_ids, attention_mask: int [B, L] -> float32 [B, H] unit rows (all-zero mask rows
+    give zero vectors). Pure; the caller jits.
+    """
+    hidden = module.apply(params, input_ids, attention_mask)
+    mask = attention_mask.astype(hidden.dtype)[..., None]
+    summed = jnp.sum(hidden * mask, axis=1)
+    pooled = summed / jnp.maximum(jnp.sum(mask, axis=1), 1e-9)
+    norm = jnp.linalg.norm(pooled, axis=-1, keepdims=True)
+    return pooled / jnp.maximum(norm, 1e-12)
+
+
 def _pick_bucket(n: int, buckets: Sequence[int]) -> int:
     for b in buckets:
         if n <= b:
@@ -162,12 +176,7 @@ class MiniLMEncoder:
 
     def _embed(self, params, input_ids, attention_mask):
         self.trace_count += 1
-        hidden = self._module.apply(params, input_ids, attention_mask)
-        mask = attention_mask.astype(hidden.dtype)[..., None]
-        summed = jnp.sum(hidden * mask, axis=1)
-        pooled = summed / jnp.maximum(jnp.sum(mask, axis=1), 1e-9)
-        norm = jnp.linalg.norm(pooled, axis=-1, keepdims=True)
-        return pooled / jnp.maximum(norm, 1e-12)
+        return sentence_embedding(self._module, params, input_ids, attention_mask)
 
     def tokenize(self, texts: Sequence[str]) -> list[list[int]]:
         """Token ids per text ([CLS] ... [SEP], truncated to `max_length`)."""
