@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mfjax.language import CachedEncoder, MiniLMEncoder, TextEncoder, find_model_dir
+from mfjax.language import (CachedEncoder, MiniLMEncoder, TextEncoder, default_encoder,
+                            find_model_dir)
 from mfjax.language.encoder import MODEL_PIP_NAME
 
 FIXTURE = Path(__file__).parent / "fixtures" / "minilm_reference.npz"
@@ -17,7 +18,7 @@ FIXTURE = Path(__file__).parent / "fixtures" / "minilm_reference.npz"
 
 @pytest.fixture(scope="module")
 def encoder():
-    return MiniLMEncoder()
+    return default_encoder()  # shared with the matching tests: one load, one compile
 
 
 @pytest.fixture(scope="module")

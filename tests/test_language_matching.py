@@ -32,7 +32,7 @@ def encoder(cache_dir):
         enc = matching._default_cached_encoder()
         queries = [s.query for t in TASK_IDS for split in SPLITS
                    for p in all_phrasings(t, split)
-                   for s in matching._analyse(split_steps(p))]
+                   for s in matching._analyse(split_steps(p), p)]
         enc.encode(list(dict.fromkeys(queries)))
         yield enc
     matching._default_cached_encoder.cache_clear()
@@ -66,6 +66,21 @@ def test_unseen_phrasings(encoder):
     ok, n, wrong = _accuracy("unseen", encoder)
     print(f"unseen: {ok}/{n} = {ok / n:.4f}; wrong: {wrong[:5]}")
     assert ok / n >= 0.95, wrong[:10]
+
+
+def test_free_form_regression_set(encoder):
+    cases = json.loads((REPO / "tests" / "fixtures" / "instructions_blind.json").read_text())
+    wrong = []
+    for text, category, expected in cases["cases"]:
+        try:
+            got = match_instruction(text, category, encoder=encoder).task_ids
+        except InstructionError as e:
+            got = str(e)
+        if got != expected:
+            wrong.append((text, expected, got))
+    n = len(cases["cases"])
+    print(f"free-form regression set: {n - len(wrong)}/{n}")
+    assert len(wrong) <= n // 10, wrong
 
 
 def test_lexical_side_check_fixes_embedding_confusions(encoder):
@@ -110,6 +125,12 @@ def test_lexical_side_check_fixes_embedding_confusions(encoder):
      ["long-sleeve/left", "long-sleeve/right", "long-sleeve/bottom-up"]),
     ("Go ahead and start with the left sleeve and fold it in.", "short-sleeve",
      ["short-sleeve/left"]),
+    ("Take the right sleeve and fold it over to the left.", "short-sleeve",
+     ["short-sleeve/right"]),
+    ("Fold the long sleeves in, right one first.", "long-sleeve",
+     ["long-sleeve/right", "long-sleeve/left"]),
+    ("Fold the shirt: left sleeve, right sleeve, then bottom.", "short-sleeve",
+     ["short-sleeve/left", "short-sleeve/right", "short-sleeve/bottom-up"]),
 ])
 def test_multi_step_order(encoder, text, category, expected):
     r = match_instruction(text, category, encoder=encoder)

@@ -3,9 +3,12 @@
 `match_instruction(text, category=None)`:
 1. splits the text into steps on sequencing words ("then", "after that", "and then",
    "next", "finally", commas, semicolons, "X before Y", "X after Y", "after X, Y",
-   "before X, Y", a new verb after "and"), drops fillers ("first", "please", ...), merges
-   a pronoun clause back into its antecedent ("take the left sleeve and fold it in"),
-   and expands "both sleeves" / "the sleeves" into the left and the right stage;
+   "before X, Y", a new verb after "and"), drops fillers ("first", "please", "could
+   you", ...) and a "header:" before a list, moves a step marked "... first" to the
+   front, merges "and <verb> it" back into its antecedent ("take the left sleeve and
+   fold it in"), lets verbless fragments borrow the instruction's verb ("..., then the
+   right one"), and expands "both sleeves" / "the sleeves" into the left and the right
+   stage; a stage asked for twice is done once, where it first appears;
 2. reads lexical cues: the garment words name the categories a text can be about
    (sleeve/arm -> short- or long-sleeve, leg/waistband -> pants, "T-shirt" -> short-sleeve,
    ...), the side words give the side a step folds from ("left sleeve", "from the left",
@@ -94,6 +97,7 @@ _FILLER_END = ("first", "last", "at the end", "afterwards", "please", "next", "t
 
 _WORD_RE = re.compile(r"[a-z0-9]+(?:-[a-z0-9]+)*")
 _VERB_ALT = "|".join(sorted(_VERBS, key=len, reverse=True))
+_PRONOUN_CLAUSE_RE = re.compile(rf"(?:{_VERB_ALT})\s+(?:it|them)\b", flags=re.I)
 _SEPARATOR_RE = re.compile(
     r"\s*(?:[,;:!?]+|\.(?:\s|$)|\.$)\s*(?:and\s+then\b|and\s+finally\b|and\b)?"
     r"|\s+\band\s+then\b|\s+\bafter\s+(?:that|this|which)\b|\s+\bafterwards?\b"
@@ -184,8 +188,13 @@ def split_steps(text: str) -> list[str]:
     pieces.append(text[pos:])
     seps.append(None if pos == 0 else prev)
     steps: list[str] = []
+    first: list[bool] = []  # 'left one first': moved to the front
     pending_before: list[str] = []  # 'before X, Y' -> Y then X
-    for piece, sep in zip(pieces, seps):
+    for k, (piece, sep) in enumerate(zip(pieces, seps)):
+        nxt = seps[k + 1] if k + 1 < len(seps) else None
+        if nxt is not None and nxt.startswith(":") and not set(_words(piece)) & _SIDE_WORDS:
+            continue  # 'Fold the shirt: left sleeve, right sleeve, ...' - a header
+        marked = bool(re.search(r"\bfirst\s*$", piece.strip(" .,;:!?"), flags=re.I))
         piece = _strip_fillers(piece)
         lead = re.match(r"(before|after)\s+", piece, flags=re.I)
         if lead and lead.group(1).lower() == "before":
@@ -197,19 +206,22 @@ def split_steps(text: str) -> list[str]:
             sub = _strip_fillers(sub)
             if not _words(sub):
                 continue
-            w = set(_words(sub))
-            # 'take the left sleeve and fold it in': a pronoun clause joined by a bare
+            # 'take the left sleeve and fold it in': '<verb> it/them' joined by a bare
             # 'and' continues its antecedent's step.
-            if (steps and sep == "and" and w & _PRONOUNS
-                    and not w & {"left", "right", "other"} and not w & _PART_WORDS):
+            if steps and sep == "and" and _PRONOUN_CLAUSE_RE.match(sub):
                 steps[-1] = steps[-1] + " and " + sub
                 continue
             steps.append(sub)
+            first.append(marked)
         if pending_before and steps:
             steps.extend(pending_before)
+            first.extend([False] * len(pending_before))
             pending_before = []
-    steps.extend(p for p in pending_before if _words(p))
-    return steps
+    for p in pending_before:
+        if _words(p):
+            steps.append(p)
+            first.append(False)
+    return [s for s, f in zip(steps, first) if f] + [s for s, f in zip(steps, first) if not f]
 
 
 def _side_of(words: list[str]) -> str | None:
@@ -267,8 +279,14 @@ class _Step:
     folding: bool        # lexical cue that the step is about folding a garment
 
 
-def _analyse(step_texts: list[str]) -> list[_Step]:
+def _analyse(step_texts: list[str], text: str) -> list[_Step]:
     out, prev_side = [], None
+    # A verbless fragment ('the right one') borrows the verb of the instruction ('fold
+    # the left sleeve, then the right one'); a list of parts without any verb ('left
+    # sleeve, right sleeve, then the hem') must start with a part and a side/direction.
+    w0 = set(_words(step_texts[0])) if step_texts else set()
+    has_verb = bool(set(_words(text)) & _VERBS) or bool(
+        w0 & _PART_WORDS and w0 & (_SIDE_WORDS | _DIRECTION_WORDS))
     for t in step_texts:
         words = _words(t)
         side = _side_of(words)
@@ -286,10 +304,9 @@ def _analyse(step_texts: list[str]) -> list[_Step]:
             folding = ((bool(ws & _FOLD_VERBS) and (part or direction or has_side))
                        or (part and (direction or has_side)))
         else:
-            # A verbless fragment ('the right one', 'left sleeve'): the verb is implied.
-            query = "fold " + t if out else t
-            folding = (part and (has_side or direction)) if not out else (
-                part or has_side or bool(ws & _CONTINUATION_WORDS))
+            query = "fold " + t if has_verb else t
+            folding = (part or has_side or direction or bool(ws & _CONTINUATION_WORDS)
+                       ) if has_verb else (part and (has_side or direction))
         out.append(_Step(t, query, side, both, folding))
         prev_side = side if side is not None else ("right" if both else prev_side)
     return out
@@ -371,7 +388,7 @@ def match_instruction(text: str, category: str | None = None,
         raise InstructionError(f"empty instruction {text!r}")
     encoder = encoder if encoder is not None else _default_cached_encoder()
     bank = _bank_for(encoder)
-    steps = _analyse(split_steps(text)) or [_Step(text, text, None, False, False)]
+    steps = _analyse(split_steps(text), text) or [_Step(text, text, None, False, False)]
     scores = bank.scores(np.asarray(encoder.encode([s.query for s in steps]), np.float32))
 
     allowed, cues = _text_categories(_words(text))
@@ -418,6 +435,7 @@ def match_instruction(text: str, category: str | None = None,
             f"step {st.text!r} asks for {what}, which a {cat} garment does not have "
             f"(its stages: {', '.join(ins.task_ids(cat))})", _closest(scores[i]))
     cat, (tids, sc) = best
+    steps_of = [i for i, st in enumerate(steps) for _ in _candidates(st, cat)]
     # Each step must look like a folding instruction for its task.
     k = 0
     for i, st in enumerate(steps):
@@ -433,7 +451,11 @@ def match_instruction(text: str, category: str | None = None,
                 f"(best allowed score {max(sc[k:k + n]):.2f} < {min_score:.2f})",
                 _closest(scores[i]))
         k += n
-    return MatchResult(tids, sc, cat, source, [s.text for s in steps])
+    # A stage asked for twice ('take the right sleeve, fold it over to the left') is done
+    # once, where it first appears.
+    keep = [j for j, t in enumerate(tids) if t not in tids[:j]]
+    return MatchResult([tids[j] for j in keep], [sc[j] for j in keep], cat, source,
+                       [steps[steps_of[j]].text for j in keep])
 
 
 def _cats_of(cue: str) -> frozenset[str]:
