@@ -17,7 +17,7 @@ CLOTH3D) into a `Garment` in the mfjax frame:
   5. scale: a garment whose largest extent is outside [0.15, 3] m is converted by the
      unit factor (0.001, 0.01, 0.0254, 0.1, 10, 100, 1000) that brings it closest to a
      typical size of its category; none fitting => GarmentError (too small / too large);
-  6. laid flat (z = 0 at its lowest point), centred in x, y;
+  6. laid flat (lowest point at z = z_bottom, 1 mm by default), centred in x, y;
   7. remeshed to about `resolution` vertices: long edges subdivided (trimesh) or
      quadric-decimated (fast_simplification) when far off;
   8. keypoints inferred geometrically from the openings and the seams (edges whose two
@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 
 from mfjax.garments.garment import CATEGORIES, KEYPOINTS, Garment
-from mfjax.garments.procedural import DEFAULT_RESOLUTION
+from mfjax.garments.procedural import DEFAULT_RESOLUTION, DEFAULT_Z_BOTTOM
 from mfjax.garments.topology import boundary_loops, edge_face_counts
 
 PLAUSIBLE_EXTENT = (0.15, 3.0)  # metres, largest in-plane extent of a garment
@@ -379,7 +379,8 @@ def _resize(v, f, resolution: int):
 
 
 def load_garment(path, category: str | None = None, resolution: int = DEFAULT_RESOLUTION,
-                 rescale="auto", remesh: bool = True) -> Garment:
+                 rescale="auto", remesh: bool = True,
+                 z_bottom: float = DEFAULT_Z_BOTTOM) -> Garment:
     """Imports a two-layer garment mesh file as a `Garment` (see the module docstring).
 
     Args:
@@ -390,6 +391,8 @@ def load_garment(path, category: str | None = None, resolution: int = DEFAULT_RE
       rescale: "auto" (convert implausible sizes by a unit factor), False (raise on
         implausible sizes) or a number (multiply coordinates by it).
       remesh: False keeps the mesh's own resolution.
+      z_bottom: height of the lowest point above the table (default 1 mm, where the
+        procedural garments' back panel lies; 0 puts it on the table).
     Raises:
       GarmentError (a ValueError) naming the problem: no faces, faces that cannot be
       triangulated, NaN/inf coordinates, zero area, too small / too large, not a
@@ -425,6 +428,7 @@ def load_garment(path, category: str | None = None, resolution: int = DEFAULT_RE
             v[:, 2] -= v[:, 2].min()
             _, openings, _ = _identify_openings(v, f, category, where)
     keypoints = infer_keypoints(v, f, category, openings)
+    v[:, 2] += z_bottom
     z = v[:, 2]
     zmid, thick = 0.5 * (z.min() + z.max()), np.ptp(z)
     layer = np.where(z > zmid + 0.25 * thick, 1, np.where(z < zmid - 0.25 * thick, 0, 2))

@@ -9,9 +9,9 @@ Method (NumPy + scipy's Delaunay only, so it runs wherever JAX does):
      outline without a constrained-Delaunay solver.
   3. Fill the inside with an equilateral lattice of spacing `h`, dropping lattice points
      closer than 0.45 h to the outline or inside any boundary edge's diametral circle.
-  4. Delaunay-triangulate, keep the triangles whose centroid is inside the outline, then a
-     few rounds of Laplacian smoothing of the interior vertices (a move that would leave
-     the outline or encroach a boundary edge is not taken) with re-triangulation.
+  4. Delaunay-triangulate, keep the triangles inside the outline, then a few rounds of
+     Laplacian smoothing of the interior vertices (a move that would leave the outline or
+     encroach a boundary edge is not taken) and one re-triangulation.
   5. Verify: the mesh boundary is exactly the outline's edge loop.
 """
 
@@ -49,21 +49,63 @@ class PanelMesh:
     seam_vertex: np.ndarray
 
 
-def _resample(points: np.ndarray, n: int) -> np.ndarray:
-    """n points at uniform arc length along a polyline, start included, end excluded."""
+def _arc_positions(length: float, n: int, h: float, grade_start: bool, grade_end: bool,
+                  k: int = 4) -> np.ndarray:
+    """n piece start positions along [0, length): uniform, except that next to a sharp
+    wedge corner the first `k` pieces are exactly `h` long. Equal spacing on both sides of
+    a narrow wedge (e.g. an armpit) keeps the two sides from encroaching on each other's
+    edges (no cascade of splits down to the corner)."""
+    n_fixed = k * (int(grade_start) + int(grade_end))
+    if n_fixed == 0 or length < (n_fixed + 1) * h or n <= n_fixed:
+        return np.arange(n) * (length / n)
+    head = np.arange(k) * h if grade_start else np.zeros(0)
+    mid_start = k * h if grade_start else 0.0
+    mid_end = length - (k * h if grade_end else 0.0)
+    n_mid = n - n_fixed
+    mid = mid_start + np.arange(n_mid) * ((mid_end - mid_start) / n_mid)
+    tail = length - np.arange(k, 0, -1) * h if grade_end else np.zeros(0)
+    return np.concatenate([head, mid, tail])
+
+
+def _resample(points: np.ndarray, n: int, h: float | None = None, grade_start: bool = False,
+              grade_end: bool = False) -> np.ndarray:
+    """n points along a polyline (start included, end excluded), see `_arc_positions`."""
     seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
     s = np.concatenate([[0.0], np.cumsum(seg)])
-    t = np.arange(n) * (s[-1] / n)
+    t = _arc_positions(s[-1], n, h if h is not None else s[-1] / n, grade_start, grade_end)
     x = np.interp(t, s, points[:, 0])
     y = np.interp(t, s, points[:, 1])
     return np.stack([x, y], axis=1)
 
 
-def _boundary(outline: Outline, h: float, min_opening_pieces: int = 3):
+def _sharp_wedges(outline: Outline, max_wedge_deg: float = 60.0) -> np.ndarray:
+    """bool [num_segments]: the joint at the start of segment k is a reflex corner whose
+    outside wedge is narrower than `max_wedge_deg`."""
+    segs = outline.segments
+    prev = np.array([s.points[-2] for s in segs[-1:] + segs[:-1]])
+    joint = np.array([s.points[0] for s in segs])
+    nxt = np.array([s.points[1] for s in segs])
+    u, v = prev - joint, nxt - joint
+    # CCW polygon: interior angle measured from the next edge to the previous one.
+    ang = np.mod(np.arctan2(u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0], (u * v).sum(1)), 2 * np.pi)
+    interior = 2 * np.pi - ang
+    return interior > 2 * np.pi - np.radians(max_wedge_deg)
+
+
+def _boundary(outline: Outline, h: float, min_opening_pieces: int = 2):
+    sharp = _sharp_wedges(outline)
+    m = len(outline.segments)
+    # An opening needs >= 2 pieces (one free vertex per panel) to stay open.
+    parts = {}
+    for s in outline.segments:
+        if not s.seam:
+            parts[s.opening] = parts.get(s.opening, 0) + 1
     pts, seg_ids = [], []
     for k, s in enumerate(outline.segments):
-        n = max(min_opening_pieces if not s.seam else 1, int(round(s.length / h)))
-        p = _resample(s.points, n)
+        lo = 1 if s.seam else -(-min_opening_pieces // parts[s.opening])
+        n = max(lo, int(round(s.length / h)))
+        p = _resample(s.points, n, h, grade_start=bool(sharp[k]),
+                      grade_end=bool(sharp[(k + 1) % m]))
         pts.append(p)
         seg_ids.append(np.full(n, k, np.int32))
     return np.concatenate(pts), np.concatenate(seg_ids)
@@ -207,15 +249,20 @@ def triangulate_outline(outline: Outline, h: float, smoothing_rounds: int = 3) -
     points = np.concatenate([bpts, cand])
     tri = _delaunay_inside(points, bpts, nb)
 
+    # Laplacian smoothing on the first triangulation's connectivity, then re-triangulate
+    # once (the moves are a fraction of h, so the connectivity barely changes).
+    near = dense.query(points[nb:])[0] < 2.0 * h
     for _ in range(smoothing_rounds):
         inner = points[nb:].copy()
         target = _neighbour_mean(points, tri)[nb:]
-        ok = clear_of_outline(target, 0.3 * h)
-        # Only a point near the outline can cross it in one move: test those exactly.
-        risky = ok & (dense.query(inner)[0] < 2.0 * h)
+        ok = np.ones(len(inner), bool)
+        # Only a point near the outline can cross or crowd it: test those.
+        ok[near] = clear_of_outline(target[near], 0.3 * h)
+        risky = ok & near
         ok[risky] = points_in_polygon(target[risky], bpts)
         inner[ok] = target[ok]
         points = np.concatenate([bpts, inner])
+    if smoothing_rounds:
         tri = _delaunay_inside(points, bpts, nb)
 
     # Drop interior points no triangle uses (cannot normally happen) and re-index.

@@ -40,6 +40,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 PARAM_NAMES = (
     "subtype", "body_length", "chest_width", "hem_width", "shoulder_width",
@@ -266,6 +267,9 @@ def _top_outline(category: str, g: dict) -> Outline:
         cuff_top = shoulder + g["sleeve_length"] * d
         cuff_bot = cuff_top + g["cuff_width"] * nrm
         cuff_mid = 0.5 * (cuff_top + cuff_bot)
+        underside = np.linalg.norm(cuff_bot - armpit)
+        if underside < max(0.04, 0.3 * g["sleeve_length"]) or g["cuff_width"] > g["sleeve_width"]:
+            raise OutlineError("sleeve underside too short (armpit next to the cuff)")
         segs.append(Segment("right_underside", True, "", _line(armpit, cuff_bot)))
         segs.append(Segment("right_cuff_lo", False, "right_cuff", _line(cuff_bot, cuff_mid)))
         segs.append(Segment("right_cuff_hi", False, "right_cuff", _line(cuff_mid, cuff_top)))
@@ -332,11 +336,18 @@ def _segments_intersect(p1, p2, q1, q2) -> np.ndarray:
     def orient(a, b, c):
         return ((b[..., 0] - a[..., 0]) * (c[..., 1] - a[..., 1])
                 - (b[..., 1] - a[..., 1]) * (c[..., 0] - a[..., 0]))
-    P1, P2 = p1[:, None], p2[:, None]
-    Q1, Q2 = q1[None], q2[None]
+    # Bounding-box prefilter, then the orientation test on the few candidate pairs.
+    lo_p, hi_p = np.minimum(p1, p2), np.maximum(p1, p2)
+    lo_q, hi_q = np.minimum(q1, q2), np.maximum(q1, q2)
+    cand = ((lo_p[:, None, 0] <= hi_q[None, :, 0]) & (lo_q[None, :, 0] <= hi_p[:, None, 0])
+            & (lo_p[:, None, 1] <= hi_q[None, :, 1]) & (lo_q[None, :, 1] <= hi_p[:, None, 1]))
+    i, j = np.nonzero(cand)
+    P1, P2, Q1, Q2 = p1[i], p2[i], q1[j], q2[j]
     d1, d2 = orient(P1, P2, Q1), orient(P1, P2, Q2)
     d3, d4 = orient(Q1, Q2, P1), orient(Q1, Q2, P2)
-    return (d1 * d2 < 0) & (d3 * d4 < 0)
+    out = np.zeros(cand.shape, bool)
+    out[i, j] = (d1 * d2 < 0) & (d3 * d4 < 0)
+    return out
 
 
 def check_outline(outline: Outline, min_gap: float = 0.01, min_angle_deg: float = 6.0) -> None:
@@ -372,8 +383,8 @@ def check_outline(outline: Outline, min_gap: float = 0.01, min_angle_deg: float 
     seg_len = np.linalg.norm(b - a, axis=1)
     s = np.concatenate([[0.0], np.cumsum(seg_len)[:-1]])
     total = seg_len.sum()
-    dist = np.linalg.norm(poly[:, None] - poly[None], axis=-1)
-    along = np.abs(s[:, None] - s[None])
-    along = np.minimum(along, total - along)
-    if np.any((dist < min_gap) & (along > 0.3)):
-        raise OutlineError("two parts of the outline come closer than min_gap")
+    pairs = cKDTree(poly).query_pairs(min_gap, output_type="ndarray")
+    if len(pairs):
+        along = np.abs(s[pairs[:, 0]] - s[pairs[:, 1]])
+        if np.any(np.minimum(along, total - along) > 0.3):
+            raise OutlineError("two parts of the outline come closer than min_gap")
