@@ -1,0 +1,160 @@
+"""Fold programs: run a garment's fold stages in the simulator and record trajectories.
+
+`fold_stage` is pure (one garment; `jit(vmap(...))` it over a batch, see
+`fold_stage_batch`). `fold_sequence_host` is the host driver the dataset generator and
+the oracle baseline use: it folds a padded batch stage by stage and, when a collision
+buffer overflows, reallocates the capacities and redoes the stage (never truncates).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from mfjax import sim
+from mfjax.folding.plans import FoldPlan, FoldTiming, plan_stage, stage_controls
+
+GRASP_CAPACITY = 32  # vertex ids recorded per gripper (padded with -1)
+
+
+@struct.dataclass
+class StageResult:
+    """What one fold stage produced (one garment; add a leading batch axis for a batch).
+
+    frames: float32 [F + 1, V, 3]: frame 0 is the state before the stage.
+    grasp_paths: float32 [2, F + 1, 3]: gripper position at each frame.
+    grasp_vertex_ids: int32 [2, GRASP_CAPACITY], -1 padded: vertices each gripper took.
+    plan: the FoldPlan.
+    """
+
+    frames: jax.Array
+    grasp_paths: jax.Array
+    grasp_vertex_ids: jax.Array
+    plan: FoldPlan
+
+
+def grasp_set(positions, vertex_mask, point, radius, capacity: int = GRASP_CAPACITY):
+    """Ids of the vertices within `radius` of `point`, nearest first, -1 padded [capacity]."""
+    d2 = jnp.sum((positions - point) ** 2, axis=-1)
+    d2 = jnp.where(vertex_mask, d2, jnp.inf)
+    neg, idx = jax.lax.top_k(-d2, capacity)
+    return jnp.where(-neg < radius**2, idx, -1).astype(jnp.int32)
+
+
+def fold_stage(model: sim.ClothModel, state: sim.ClothState, keypoints, category: str,
+               side: str, timing: FoldTiming, self_collision: bool = True):
+    """Runs one heuristic fold stage for one garment.
+
+    Args:
+      model, state: one garment's ClothModel and current ClothState.
+      keypoints: dict name -> int32 scalar vertex id.
+      category, side: static stage selector.
+      timing: FoldTiming (static).
+    Returns:
+      (new state, StageResult).
+    """
+    x0 = state.positions
+    plan = plan_stage(category, side, x0, keypoints)
+    pos, on = stage_controls(plan, x0, timing, model.params.dt)
+    controls = sim.Control(gripper_pos=pos, gripper_on=on)
+    state, frames = sim.rollout(model, state, controls, timing.steps_per_frame, self_collision)
+    frames = jnp.concatenate([x0[None], frames], axis=0)
+    k = timing.steps_per_frame
+    paths = jnp.concatenate([plan.grasp_points[None], pos[k - 1::k]], axis=0)  # [F+1, 2, 3]
+    ids = jax.vmap(lambda p: grasp_set(x0, model.vertex_mask, p, model.params.grasp_radius))(
+        plan.grasp_points)
+    ids = jnp.where(plan.active[:, None], ids, -1)
+    return state, StageResult(frames=frames, grasp_paths=jnp.swapaxes(paths, 0, 1),
+                              grasp_vertex_ids=ids, plan=plan)
+
+
+@functools.lru_cache(maxsize=None)
+def _batched_stage(category: str, side: str, timing: FoldTiming, self_collision: bool):
+    f = functools.partial(fold_stage, category=category, side=side, timing=timing,
+                          self_collision=self_collision)
+    return jax.jit(jax.vmap(f))
+
+
+def keypoint_arrays(garments) -> dict[str, jnp.ndarray]:
+    """Stack the garments' keypoint ids into dict name -> int32 [B] (one category)."""
+    names = sorted(garments[0].keypoints)
+    for g in garments:
+        if sorted(g.keypoints) != names:
+            raise ValueError(f"garment {g.name!r} has keypoints {sorted(g.keypoints)}, "
+                             f"expected {names} (mixed categories in one batch?)")
+    return {n: jnp.asarray([g.keypoints[n] for g in garments], jnp.int32) for n in names}
+
+
+def fold_stage_batch(model, state, keypoints, category: str, side: str,
+                     timing: FoldTiming = FoldTiming(), self_collision: bool = True,
+                     max_retries: int = 4):
+    """Host driver: one stage for a padded batch, redone with larger buffers on overflow.
+
+    Returns (state, StageResult batched, model with the capacities finally used).
+    """
+    for attempt in range(max_retries + 1):
+        fn = _batched_stage(category, side, timing, self_collision)
+        new_state, result = fn(model, state, keypoints)
+        before = np.asarray(state.error_bits) & sim.OVERFLOW_BITS
+        now = np.asarray(new_state.error_bits) & sim.OVERFLOW_BITS
+        if not np.any(now & ~before):
+            return new_state, result, model
+        if attempt == max_retries:
+            raise RuntimeError(
+                f"fold_stage_batch: collision buffers still overflow after {max_retries} "
+                f"reallocations ({sim.describe_errors(int(np.bitwise_or.reduce(now.ravel())))})")
+        need_cell = int(np.max(np.asarray(new_state.max_cell_occupancy)))
+        need_nbr = int(np.max(np.asarray(new_state.max_neighbours)))
+        model = sim.with_capacity(
+            model,
+            cell_capacity=max(int(np.ceil(model.cell_capacity * 1.5)), int(np.ceil(need_cell * 1.25))),
+            neighbour_capacity=max(int(np.ceil(model.neighbour_capacity * 1.5)),
+                                   int(np.ceil(need_nbr * 1.25))))
+    raise AssertionError("unreachable")
+
+
+def shard_batch(tree):
+    """Places a batch pytree (leading axis B) across every local device along B.
+
+    With one device, or B not divisible by the device count, it is returned as is; `jit`
+    then partitions the vmapped computation over the devices that hold the batch.
+    """
+    devices = jax.local_devices()
+    leaves = jax.tree.leaves(tree)
+    if len(devices) < 2 or not leaves:
+        return tree
+    b = leaves[0].shape[0]
+    if b % len(devices):
+        return tree
+    mesh = jax.sharding.Mesh(np.asarray(devices), ("batch",))
+    spec = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
+    return jax.device_put(tree, spec)
+
+
+def fold_sequence_host(garments, sides, params: sim.SimParams | None = None,
+                       timing: FoldTiming = FoldTiming(), self_collision: bool = True):
+    """Folds a list of garments of one category through the stages `sides`.
+
+    Returns:
+      (results: list over stages of StageResult with batch axis [B, ...] as NumPy,
+       final positions float32 [B, V_cap, 3], vertex counts int [B], error bits int [B]).
+    """
+    category = garments[0].category
+    if any(g.category != category for g in garments):
+        raise ValueError("fold_sequence_host: all garments of one batch must share a category")
+    params = params or sim.SimParams()
+    model, _ = sim.build_batch(garments, params)
+    state = jax.vmap(sim.init)(model)
+    kps = keypoint_arrays(garments)
+    model, state, kps = shard_batch((model, state, kps))
+    results = []
+    for side in sides:
+        state, res, model = fold_stage_batch(model, state, kps, category, side, timing,
+                                             self_collision)
+        results.append(jax.tree.map(np.asarray, res))
+    counts = np.asarray([g.num_vertices for g in garments])
+    return results, np.asarray(state.positions), counts, np.asarray(state.error_bits)
