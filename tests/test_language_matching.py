@@ -83,6 +83,26 @@ def test_free_form_regression_set(encoder):
     assert len(wrong) <= n // 10, wrong
 
 
+def test_blind_free_form_set(encoder):
+    """Written after the rules were frozen, never used to tune them (23/25 when written;
+    both misses were refusals). A miss may be a refusal, never a wrong plan."""
+    cases = json.loads((REPO / "tests" / "fixtures" / "instructions_blind2.json").read_text())
+    ok, wrong_plans = 0, []
+    for text, category, expected in cases["cases"]:
+        try:
+            got = match_instruction(text, category, encoder=encoder).task_ids
+        except InstructionError:
+            continue
+        if got == expected:
+            ok += 1
+        else:
+            wrong_plans.append((text, expected, got))
+    n = len(cases["cases"])
+    print(f"blind free-form set: {ok}/{n}")
+    assert not wrong_plans
+    assert ok / n >= 0.8
+
+
 def test_lexical_side_check_fixes_embedding_confusions(encoder):
     """Embedding similarity alone (argmax within the category) confuses left and right on
     many unseen phrasings; the lexical side check gets every one of them right."""
