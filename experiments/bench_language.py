@@ -39,7 +39,7 @@ def main(argv=None) -> None:
             enc = MiniLMEncoder(length_buckets=(args.length,),
                                 batch_buckets=tuple(sorted(args.batches)),
                                 precision=args.precision)
-        except FileNotFoundError as e:
+        except (FileNotFoundError, ImportError) as e:  # no model package / tokenizers
             print(json.dumps({"note": f"real weights unavailable ({e}); random weights"}))
     if enc is not None:
         module, params, config = enc._module, enc.params, enc.config
