@@ -2,7 +2,6 @@
 compile cache, and the on-disk embedding cache."""
 
 import json
-import os
 import threading
 from pathlib import Path
 

@@ -79,7 +79,6 @@ into toward towards half middle centre center down under together lengthwise sid
 meet meets""".split())
 _SIDE_WORDS = frozenset({"left", "right", "left-hand", "right-hand"})
 _CONTINUATION_WORDS = frozenset({"other", "one", "both", "up"})
-_PRONOUNS = frozenset({"it", "them", "this", "that", "these", "those"})
 _PART_WORDS = frozenset(set(_CATEGORY_WORDS) | {"hem", "hems", "bottom", "cuff", "cuffs",
                                                  "garment", "cloth", "clothes", "waist",
                                                  "hemline", "opening", "openings"})
