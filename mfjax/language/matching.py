@@ -37,8 +37,10 @@ import numpy as np
 from mfjax.language import instructions as ins
 from mfjax.language.encoder import TextEncoder
 
-# A step whose best allowed task scores below this is refused (see tests for the margin
-# between the lowest folding phrasing and the highest unrelated sentence).
+# A step whose best allowed task scores below this is refused. The lowest-scoring unseen
+# phrasing scores 0.40 and seen ones >= 0.89, but unrelated garment talk scores high too
+# ("wash the shirt" 0.69): what refuses such text is the lexical folding cue (`_Step.
+# folding`); this threshold is the second line.
 MIN_SCORE = 0.35
 
 _SLEEVED = frozenset({"short-sleeve", "long-sleeve"})
