@@ -10,7 +10,8 @@ CLOTH3D) into a `Garment` in the mfjax frame:
      coordinate axis when within 10 degrees). A y-up file (thin along y) is rotated
      (X, Y, Z) -> (X, -Z, Y), the inverse of the usual z-up -> y-up export, so file +Y
      becomes +z; a z-up file is kept;
-  4. openings = boundary loops. Tops have 4 (the hem is the longest; the neck is the one
+  4. openings = boundary loops (when there are too many, loops that touch no seam are
+     ignored as holes). Tops have 4 (the hem is the longest; the neck is the one
      on the hem's symmetry axis; the other two are cuffs or armholes), pants 3 (the waist
      is the longest). The garment is turned in the table plane so that the neck/waist
      points to +y; the category, when not given, is classified from the loops;
@@ -161,6 +162,11 @@ def _identify_openings(v: np.ndarray, faces: np.ndarray, category: str | None, w
         loops = boundary_loops(faces)
     except ValueError as e:
         raise GarmentError(f"{where}: not a manifold garment mesh ({e})") from e
+    if len(loops) > 4 or (category == "pants" and len(loops) > 3):
+        # Holes inside a panel (button holes, mesh defects) are not openings: an opening
+        # ends at seams, so keep the loops that touch a seam (fold) vertex.
+        seam_vertices = set(_fold_graph(v, faces))
+        loops = [lp for lp in loops if seam_vertices.intersection(lp.tolist())]
     n = len(loops)
     want = {3: "pants", 4: "top"}
     if category is not None:

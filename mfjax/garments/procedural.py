@@ -22,7 +22,7 @@ import numpy as np
 
 from mfjax.garments import outline as outline_lib
 from mfjax.garments.garment import CATEGORIES, KEYPOINTS, Garment
-from mfjax.garments.mesh2d import PanelMesh, triangulate_outline
+from mfjax.garments.mesh2d import MeshingError, PanelMesh, triangulate_outline
 from mfjax.garments.outline import NUM_PARAMS, P_INDEX, PARAM_NAMES, SUBTYPES
 
 DEFAULT_RESOLUTION = 3000  # target vertices per garment
@@ -161,7 +161,13 @@ def build_garment(category: str, vec: np.ndarray, resolution: int = DEFAULT_RESO
     h = edge_length if edge_length is not None else _edge_length_for(ol, resolution)
     if not h > 0:
         raise ValueError(f"edge_length must be positive, got {h}")
-    panel = _split_seam_chords(triangulate_outline(ol, h))
+    for attempt in range(4):
+        try:  # a rare non-conforming triangulation is retried at a slightly finer spacing
+            panel = _split_seam_chords(triangulate_outline(ol, h * 0.97 ** attempt))
+            break
+        except MeshingError:
+            if attempt == 3:
+                raise
     pts, tri, nb = panel.points, panel.triangles, panel.num_boundary
     n = len(pts)
     merged = np.zeros(n, bool)
