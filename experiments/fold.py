@@ -1,0 +1,104 @@
+"""Fold one garment in closed loop from an instruction, with the shipped checkpoints.
+
+  python -m experiments.fold --category short-sleeve \
+      --instruction "fold the left sleeve first, then the right, then bottom up" --out DIR
+  python -m experiments.fold --mesh shirt.obj --category short-sleeve --instruction ... --out DIR
+
+Writes DIR/fold.gif (the fold), DIR/final.png (the final state), DIR/metrics.json
+(rectangularity, area ratio, success with its thresholds, IoU with the heuristic oracle's
+final state, the matched task ids) and DIR/config.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(prog="python -m experiments.fold", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--category", help="no-sleeve | short-sleeve | long-sleeve | pants")
+    p.add_argument("--instruction", required=True, help="free-text folding instruction")
+    p.add_argument("--mesh", help="OBJ/PLY/GLB garment mesh to fold instead of a sampled one")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--resolution", type=int, default=2000, help="vertices of a sampled garment")
+    p.add_argument("--out", required=True)
+    p.add_argument("--cvae", help="trajectory CVAE checkpoint stem (default: shipped)")
+    p.add_argument("--contact", help="contact model checkpoint stem (default: shipped)")
+    p.add_argument("--mode", default="full", choices=("full", "next_step", "no_contact", "open_loop"))
+    p.add_argument("--replan-frames", type=int, default=10)
+    p.add_argument("--no-gif", action="store_true")
+    return p.parse_args(argv)
+
+
+def fail(msg: str) -> int:
+    print(f"fold: {msg}", file=sys.stderr)
+    return 2
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    from mfjax.garments import CATEGORIES, load_garment, sample_garments
+
+    if args.category is not None and args.category not in CATEGORIES:
+        return fail(f"unknown category {args.category!r}; expected one of {', '.join(CATEGORIES)}")
+    if args.mesh is None and args.category is None:
+        return fail("give --category (and optionally --mesh)")
+    try:
+        if args.mesh:
+            garment = load_garment(args.mesh, category=args.category)
+        else:
+            garment = sample_garments(args.seed, args.category, 1, resolution=args.resolution)[0]
+    except (ValueError, OSError) as e:
+        return fail(f"cannot use the garment: {e}")
+    category = garment.category
+
+    from mfjax import render
+    from mfjax.control import episode
+    from mfjax.control.closed_loop import LoopConfig
+    from mfjax.language import InstructionError
+
+    try:
+        stages = episode.plan_stages(args.instruction, category)
+    except InstructionError as e:
+        return fail(str(e))
+    try:
+        planner = episode.load_planner(args.cvae, args.contact)
+    except ValueError as e:
+        return fail(str(e))
+    os.makedirs(args.out, exist_ok=True)
+    config = LoopConfig(mode=args.mode, replan_frames=args.replan_frames,
+                        max_replans=max(1, 40 // args.replan_frames)).validate()
+    with open(os.path.join(args.out, "config.json"), "w") as f:
+        json.dump({**vars(args), "task_ids": stages.task_ids, "loop": {
+            "mode": config.mode, "replan_frames": config.replan_frames,
+            "max_replans": config.max_replans}}, f, indent=2)
+    print(f"{garment.name}: {garment.num_vertices} vertices; stages {stages.task_ids}", flush=True)
+    t0 = time.time()
+    out = episode.run_closed_loop(planner, [garment], stages, seed=args.seed, config=config)
+    t_loop = time.time() - t0
+    oracle = episode.run_oracle([garment], stages.task_ids)
+    result = episode.score(category, garment, out["final"][0], oracle["final"][0])
+    oracle_score = episode.score(category, garment, oracle["final"][0])
+    result.update(task_ids=stages.task_ids, match_scores=stages.scores, category=category,
+                  garment=garment.name, seconds_closed_loop=round(t_loop, 2),
+                  plans_per_stage=out["trace"].plans_used[0].tolist(),
+                  oracle={k: oracle_score[k] for k in ("rectangularity", "area_ratio", "success")})
+    with open(os.path.join(args.out, "metrics.json"), "w") as f:
+        json.dump(result, f, indent=2)
+    v = garment.num_vertices
+    render.render_garment(garment.__class__(**{**garment.__dict__, "vertices": out["final"][0][:v]}),
+                          os.path.join(args.out, "final.png"), keypoints=False)
+    if not args.no_gif:
+        frames = out["frames"][0][:, :v]
+        render.render_mesh_gif(frames[::2], garment.faces, os.path.join(args.out, "fold.gif"))
+    print(json.dumps(result))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,213 @@
+"""Closed-loop folding: observe -> plan (trajectory CVAE) -> act (contact model) -> repeat.
+
+For each fold stage the loop observes the garment's point cloud (fixed mesh vertex ids,
+2048 points), generates the stage's future trajectory with the CVAE, takes the frame
+`replan_frames` ahead as the sub-goal, picks the grasp(s) with the contact ensemble, and
+executes `replan_frames` frames in the simulator before it observes and plans again. A
+stage ends when the plan predicts (almost) no more motion or after `max_replans`; the
+grippers then let go and the cloth settles.
+
+Execution of one segment: a gripper closes on the chosen contact and follows the planned
+path of that point for `replan_frames` frames, its end point turned towards the contact
+model's direction (the plan's path shape — its lift — is kept). Later segments of a stage
+keep the same grasp (MetaFold's rule) and follow the new plan of the held point.
+
+Everything is one pure function of one garment (`fold_closed_loop`); `jit` it, and `vmap`
+it over garments for an evaluation. The ablations of the paper's Table III are switches
+of `LoopConfig` (all static).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from mfjax import sim
+from mfjax.control import contact as contact_sel
+from mfjax.models import trajectory_cvae
+
+MODES = ("full", "next_step", "no_contact", "open_loop")
+
+
+@struct.dataclass
+class LoopConfig:
+    """Static settings of the closed loop.
+
+    replan_frames: frames executed per plan (the paper's 10; ablations 5 and 15).
+    max_replans: plans per stage at most (a stage is `max_replans * replan_frames` frames
+      at most, before the final settle).
+    settle_frames: frames after the release of each stage.
+    steps_per_frame: simulator steps per dataset frame (as in the dataset: 6).
+    mode: "full"; "next_step" (plan only the next frame); "no_contact" (random contacts
+      among the most-moving points: the paper's w/o MF); "open_loop" (plan once per stage).
+    num_samples: contact-ensemble size.
+    done_motion: metres; a stage is done when the plan moves no point more than this.
+    """
+
+    replan_frames: int = struct.field(pytree_node=False, default=10)
+    max_replans: int = struct.field(pytree_node=False, default=4)
+    settle_frames: int = struct.field(pytree_node=False, default=6)
+    steps_per_frame: int = struct.field(pytree_node=False, default=6)
+    mode: str = struct.field(pytree_node=False, default="full")
+    num_samples: int = struct.field(pytree_node=False, default=160)
+    done_motion: float = struct.field(pytree_node=False, default=0.02)
+
+    def validate(self) -> "LoopConfig":
+        if self.mode not in MODES:
+            raise ValueError(f"LoopConfig.mode must be one of {MODES}, got {self.mode!r}")
+        if not 1 <= self.replan_frames <= 20:
+            raise ValueError(f"replan_frames must be in 1..20, got {self.replan_frames}")
+        if self.max_replans < 1 or self.settle_frames < 0 or self.steps_per_frame < 1:
+            raise ValueError("max_replans >= 1, settle_frames >= 0, steps_per_frame >= 1")
+        return self
+
+    @property
+    def frames_per_stage(self) -> int:
+        return self.max_replans * self.replan_frames + self.settle_frames
+
+
+@struct.dataclass
+class Planner:
+    """The two learned models (parameters are leaves; configs static)."""
+
+    cvae_params: Any
+    contact_params: Any
+    cvae_config: Any = struct.field(pytree_node=False)
+    contact_config: Any = struct.field(pytree_node=False)
+
+
+@struct.dataclass
+class LoopTrace:
+    """What the loop did (one garment).
+
+    frames: float32 [S * frames_per_stage, V, 3], positions after every frame.
+    contacts: float32 [S, R, 2, 3] grasp positions chosen per plan.
+    contact_valid: bool [S, R, 2].
+    plans_used: int32 [S], plans executed before the stage was judged done.
+    error_bits: int32, the simulator's error bits.
+    """
+
+    frames: jax.Array
+    contacts: jax.Array
+    contact_valid: jax.Array
+    plans_used: jax.Array
+    error_bits: jax.Array
+
+
+def _segment_controls(start, waypoints, on, steps_per_frame: int):
+    """Per-step gripper positions [k*spf, G, 3] through frame waypoints [G, k, 3]."""
+    g, k, _ = waypoints.shape
+    pts = jnp.concatenate([start[:, None], waypoints], axis=1)  # [G, k+1, 3]
+    t = (jnp.arange(k * steps_per_frame, dtype=jnp.float32) + 1.0) / steps_per_frame
+    i0 = jnp.clip(jnp.floor(t).astype(jnp.int32), 0, k - 1)
+    a = (t - i0)[None, :, None]
+    pos = pts[:, i0] * (1.0 - a) + pts[:, i0 + 1] * a  # [G, T, 3]
+    return sim.Control(gripper_pos=jnp.swapaxes(pos, 0, 1),
+                       gripper_on=jnp.broadcast_to(on, (k * steps_per_frame, g)))
+
+
+def _plan(planner: Planner, points, text_embedding, key):
+    return trajectory_cvae.sample_trajectory(planner.cvae_params, planner.cvae_config,
+                                             points, text_embedding, key, z_scale=0.0)
+
+
+def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothState,
+                     point_ids, stage_embeddings, stage_grippers: Sequence[int], key,
+                     config: LoopConfig = LoopConfig()):
+    """Folds one garment through its stages in closed loop.
+
+    Args:
+      planner: the CVAE and contact-model parameters and configs.
+      model, state: the garment in the simulator (one garment).
+      point_ids: int32 [N], mesh vertex ids observed as the point cloud (N = the CVAE's
+        num_points).
+      stage_embeddings: float32 [S, D], the instruction embedding of each stage.
+      stage_grippers: static tuple of S gripper counts (1 or 2).
+      key: PRNG key.
+      config: LoopConfig (static).
+    Returns:
+      (final ClothState, LoopTrace).
+    """
+    config.validate()
+    k, spf = config.replan_frames, config.steps_per_frame
+    horizon = 1 if config.mode == "next_step" else k
+    frames_all, contacts_all, valid_all, used_all = [], [], [], []
+    for s, num_grippers in enumerate(stage_grippers):
+        emb = stage_embeddings[s]
+        key, k_stage = jax.random.split(key)
+
+        def one_plan(carry, r):
+            st, held_idx, held_valid, done, first_traj, kk = carry
+            kk, k_plan, k_cont = jax.random.split(kk, 3)
+            pts = st.positions[point_ids]
+            traj = _plan(planner, pts, emb, k_plan)  # [21, N, 3]
+            if config.mode == "open_loop":
+                first_traj = jnp.where(r == 0, traj, first_traj)
+                # Execute the one plan made at the stage's start, segment after segment.
+                idx = jnp.clip(jnp.arange(1, k + 1) + r * k, 0, traj.shape[0] - 1)
+                seg = first_traj[idx]  # [k, N, 3]
+                goal = seg[-1]
+            else:
+                seg = traj[1:horizon + 1]
+                goal = traj[horizon]
+                if horizon < k:  # next-step: hold the one-frame goal for k frames
+                    seg = jnp.concatenate([seg, jnp.repeat(seg[-1:], k - horizon, axis=0)])
+            motion = jnp.max(jnp.linalg.norm(traj[-1] - traj[0], axis=-1))
+            now_done = done | ((r > 0) & (motion < config.done_motion))
+            # Grasp: a new one at the stage's first plan; afterwards keep the held points.
+            if num_grippers == 2:
+                region = contact_sel.lower_half_mask(pts)
+            else:
+                region = jnp.ones(pts.shape[0], bool)
+            if config.mode == "no_contact":
+                c = contact_sel.select_without_model(pts, goal, k_cont, num_grippers, region,
+                                                     config.num_samples)
+            else:
+                c = contact_sel.select_contacts(planner.contact_params, planner.contact_config,
+                                                pts, goal, k_cont, num_grippers, region,
+                                                config.num_samples)
+            new_idx = jnp.clip(c.vertex_index, 0)
+            idx = jnp.where(r == 0, new_idx, held_idx)
+            valid = jnp.where(r == 0, c.valid, held_valid)
+            # Waypoints: the plan's path of the grasped point, its end turned to the
+            # contact model's direction (kept at the plan's length).
+            path = jnp.swapaxes(seg[:, idx], 0, 1)  # [2, k, 3]
+            p0 = pts[idx]  # [2, 3]
+            disp = path[:, -1] - p0
+            length = jnp.linalg.norm(disp, axis=-1, keepdims=True)
+            use_dir = (r == 0) & (config.mode != "no_contact")
+            d_end = jnp.where(use_dir, c.direction * length, disp)
+            blend = (jnp.arange(1, k + 1, dtype=jnp.float32) / k)[None, :, None]
+            way = path + blend * (d_end - disp)[:, None, :]
+            active = valid & ~now_done
+            start = jnp.where((r == 0)[None, None] | ~st.gripper_on[:, None], p0, st.gripper_pos)
+            way = jnp.where(active[:, None, None], way, start[:, None, :])
+            ctrl = _segment_controls(start, way, active, spf)
+            st, fr = sim.rollout(model, st, ctrl, spf)
+            return (st, idx, valid, now_done, first_traj, kk), (fr, pts[idx], valid & (r == 0) | (valid & ~now_done), ~now_done)
+
+        init = (state, jnp.zeros(2, jnp.int32), jnp.zeros(2, bool), jnp.asarray(False),
+                jnp.zeros((planner.cvae_config.num_frames, point_ids.shape[0], 3), jnp.float32),
+                k_stage)
+        (state, _, _, _, _, _), (fr, cpos, cval, active) = jax.lax.scan(
+            one_plan, init, jnp.arange(config.max_replans))
+        # Release and settle.
+        off = sim.Control(
+            gripper_pos=jnp.broadcast_to(state.gripper_pos, (config.settle_frames * spf, 2, 3)),
+            gripper_on=jnp.zeros((config.settle_frames * spf, 2), bool))
+        if config.settle_frames:
+            state, settle = sim.rollout(model, state, off, spf)
+            fr = jnp.concatenate([fr.reshape((-1,) + fr.shape[2:]), settle], axis=0)
+        else:
+            fr = fr.reshape((-1,) + fr.shape[2:])
+        frames_all.append(fr)
+        contacts_all.append(cpos)
+        valid_all.append(cval)
+        used_all.append(jnp.sum(active.astype(jnp.int32)))
+    trace = LoopTrace(frames=jnp.concatenate(frames_all, axis=0),
+                      contacts=jnp.stack(contacts_all), contact_valid=jnp.stack(valid_all),
+                      plans_used=jnp.stack(used_all), error_bits=state.error_bits)
+    return state, trace

@@ -1,0 +1,124 @@
+"""One folding episode end to end: instruction -> stages -> closed loop -> metrics.
+
+The host-side glue the `experiments.fold` and `experiments.evaluate` scripts share:
+loading the shipped models, turning an instruction into stages and embeddings, preparing
+garments for the simulator, running the jitted closed loop (batched over garments), and
+scoring the result against the heuristic oracle.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from pathlib import Path
+from typing import Any, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mfjax import metrics, sim
+from mfjax.control.closed_loop import LoopConfig, Planner, fold_closed_loop
+from mfjax.folding import fold_sequence_host, num_grippers, split_task_id
+
+CHECKPOINT_DIR = Path(__file__).resolve().parents[2] / "data" / "checkpoints"
+
+
+def load_planner(cvae_path: str | Path | None = None,
+                 contact_path: str | Path | None = None) -> Planner:
+    """The shipped (or given) trajectory CVAE and contact model; clear errors if absent."""
+    from mfjax.models.checkpoint import load_cvae
+    from mfjax.models.contact_cvae import load_contact
+
+    cvae_path = Path(cvae_path or CHECKPOINT_DIR / "cvae")
+    contact_path = Path(contact_path or CHECKPOINT_DIR / "contact")
+    for p in (cvae_path, contact_path):
+        if not p.with_suffix(".json").is_file():
+            raise ValueError(f"no model checkpoint at {p} (expected {p}.json and "
+                             f"{p}.safetensors)")
+    cvae_params, cvae_config = load_cvae(cvae_path)
+    contact_params, contact_config = load_contact(contact_path)
+    return Planner(cvae_params=cvae_params, contact_params=contact_params,
+                   cvae_config=cvae_config, contact_config=contact_config)
+
+
+@dataclasses.dataclass
+class StagePlan:
+    task_ids: list[str]
+    embeddings: np.ndarray  # float32 [S, D]
+    grippers: tuple[int, ...]
+    scores: list[float]
+
+
+def plan_stages(instruction: str, category: str, encoder=None, complete: bool = True) -> StagePlan:
+    """Matches the instruction to its stages for `category` and embeds each stage.
+
+    Each stage is conditioned on its canonical description (what the CVAE was trained
+    with, among paraphrases). Raises `InstructionError` on nonsense or contradictions.
+    """
+    from mfjax.language import canonical_description, complete_plan, match_instruction
+    from mfjax.language import default_encoder
+
+    m = match_instruction(instruction, category=category, encoder=encoder)
+    tids = list(m.task_ids)
+    if complete:
+        tids = complete_plan(tids, category)
+    enc = encoder or default_encoder()
+    emb = np.asarray(enc.encode([canonical_description(t) for t in tids]), np.float32)
+    grippers = tuple(num_grippers(*split_task_id(t)) for t in tids)
+    return StagePlan(tids, emb, grippers, [float(s) for s in m.scores])
+
+
+def observation_ids(num_vertices: int, num_points: int, seed: int) -> np.ndarray:
+    """int32 [num_points] vertex ids observed as the point cloud (fixed per garment)."""
+    rng = np.random.default_rng(seed)
+    return np.sort(rng.choice(num_vertices, num_points, replace=num_vertices < num_points)).astype(np.int32)
+
+
+@functools.lru_cache(maxsize=None)
+def _loop_fn(stage_grippers: tuple[int, ...], config: LoopConfig):
+    def one(planner, model, state, point_ids, emb, key):
+        return fold_closed_loop(planner, model, state, point_ids, emb, stage_grippers, key, config)
+    return jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0, None, 0)))
+
+
+def run_closed_loop(planner: Planner, garments: Sequence, stages: StagePlan, seed: int = 0,
+                    config: LoopConfig = LoopConfig(), sim_params: sim.SimParams | None = None):
+    """Folds a batch of garments of one category in closed loop.
+
+    Returns dict with `final` float32 [B, V_cap, 3], `counts` [B], `frames`
+    [B, T, V_cap, 3], `trace` (LoopTrace, batched), `error_bits` [B].
+    """
+    model, _ = sim.build_batch(list(garments), sim_params or sim.SimParams())
+    state = jax.vmap(sim.init)(model)
+    n = planner.cvae_config.num_points
+    ids = np.stack([observation_ids(g.num_vertices, n, seed + i) for i, g in enumerate(garments)])
+    keys = jax.random.split(jax.random.PRNGKey(seed), len(garments))
+    fn = _loop_fn(tuple(stages.grippers), config)
+    final, trace = fn(planner, model, state, jnp.asarray(ids), jnp.asarray(stages.embeddings), keys)
+    return {"final": np.asarray(final.positions), "counts": np.array([g.num_vertices for g in garments]),
+            "frames": np.asarray(trace.frames), "trace": jax.tree.map(np.asarray, trace),
+            "error_bits": np.asarray(final.error_bits)}
+
+
+def run_oracle(garments: Sequence, task_ids: Sequence[str], sim_params: sim.SimParams | None = None):
+    """The heuristic fold of the same stages (the upper-bound baseline)."""
+    sides = [split_task_id(t)[1] for t in task_ids]
+    results, final, counts, bits = fold_sequence_host(list(garments), sides, sim_params)
+    frames = np.concatenate([r.frames[:, 1:] for r in results], axis=1)
+    return {"final": final, "counts": counts, "frames": frames, "error_bits": bits}
+
+
+def score(category: str, garment, final_positions, oracle_positions=None) -> dict[str, Any]:
+    """The fold metrics of one garment (all its vertices, top-down)."""
+    x0 = np.asarray(garment.vertices)
+    x1 = np.asarray(final_positions)[: garment.num_vertices]
+    out = {
+        "rectangularity": float(metrics.rectangularity(x1)),
+        "area_ratio": float(metrics.area_ratio(x0, x1)),
+        "success": bool(metrics.success(category, x0, x1)),
+        "thresholds": dict(metrics.SUCCESS_THRESHOLDS[category]),
+    }
+    if oracle_positions is not None:
+        out["iou"] = float(metrics.iou(x1, np.asarray(oracle_positions)[: garment.num_vertices]))
+    return out
