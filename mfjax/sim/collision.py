@@ -163,3 +163,30 @@ def collision_corrections(x: jax.Array, x0: jax.Array, w: jax.Array, nbr: jax.Ar
   dx = jnp.sum(push + fric, axis=1)
   count = jnp.sum(active & (wi > 0.0), axis=1).astype(x.dtype)
   return dx, count
+
+
+def separate(model, x: jax.Array, iterations: int = 30) -> jax.Array:
+  """Pushes overlapping pairs (e.g. a garment's two layers meshed closer than the
+  collision distance) apart by position projection only, so no velocity is created.
+
+  Args:
+    model: ClothModel (unbatched). x: float32 [V, 3]. iterations: static.
+  Returns:
+    float32 [V, 3] positions with listed pairs (nearly) at >= collision_distance and all
+    free vertices above the table. The overflow bits are not reported here; the first
+    `step` rebuilds the list and reports them.
+  """
+  p = model.params
+  cutoff = p.collision_distance + p.collision_skin
+  nbr, nbr_mask, *_ = build_neighbours(x, model.vertex_mask, model.exclude_nbr, cutoff,
+                                       model.cell_capacity, model.neighbour_capacity,
+                                       model.hash_size)
+  w = model.inv_mass
+
+  def body(_, x):
+    dx, cnt = collision_corrections(x, x, w, nbr, nbr_mask, p.collision_distance, 0.0)
+    x = x + dx / jnp.maximum(cnt, 1.0)[:, None]
+    z = jnp.where(w > 0.0, jnp.maximum(x[:, 2], p.table_height), x[:, 2])
+    return x.at[:, 2].set(z)
+
+  return jax.lax.fori_loop(0, iterations, body, x)

@@ -5,14 +5,18 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from mfjax.sim import tether
+
 
 def update_grasp(state, control, vertex_mask: jax.Array, radius):
   """Applies the rising and falling edges of `control.gripper_on` at the start of a step.
 
   A falling edge releases the gripper's vertices; a rising edge grabs the free, real
   vertices within `radius` of `control.gripper_pos` (gripper 0 first), recording their
-  offsets. Returns (grasp_owner int32 [V], grasp_offset float32 [V, 3], start_pos
-  float32 [G, 3]: where each gripper starts this step's linear motion).
+  offsets, and restarts that gripper's tether distances from the grabbed vertices.
+  Returns (grasp_owner int32 [V], grasp_offset float32 [V, 3], tether_dist float32 [G, V],
+  tether_anchor int32 [G, V], start_pos float32 [G, 3]: where each gripper starts this
+  step's linear motion).
   """
   on = control.gripper_on.astype(bool)
   prev_on = state.gripper_on
@@ -22,15 +26,20 @@ def update_grasp(state, control, vertex_mask: jax.Array, radius):
   owner = jnp.where(held_by_off, -1, owner)
   offset = jnp.where(held_by_off[:, None], 0.0, state.grasp_offset)
   x = state.positions
+  ids = jnp.arange(x.shape[0], dtype=jnp.int32)
+  tdist = jnp.where(on[:, None], state.tether_dist, tether.FAR)
+  tanchor = state.tether_anchor
   for g in range(on.shape[0]):
     rel = x - control.gripper_pos[g]
     near = jnp.sum(rel * rel, axis=-1) < radius * radius
     grab = rising[g] & (owner < 0) & vertex_mask & near
     owner = jnp.where(grab, g, owner)
     offset = jnp.where(grab[:, None], rel, offset)
+    tdist = tdist.at[g].set(jnp.where(rising[g], jnp.where(grab, 0.0, tether.FAR), tdist[g]))
+    tanchor = tanchor.at[g].set(jnp.where(rising[g], ids, tanchor[g]))
   start_pos = jnp.where(rising[:, None] | ~prev_on[:, None], control.gripper_pos,
                         state.gripper_pos)
-  return owner, offset, start_pos
+  return owner, offset, tdist, tanchor, start_pos
 
 
 def kinematic_positions(x: jax.Array, owner: jax.Array, offset: jax.Array,

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from mfjax.sim import bending, collision
+from mfjax.sim import bending, collision, tether
 from mfjax.sim.params import SimParams
 
 
@@ -43,6 +43,9 @@ class ClothModel:
       any colliding pair may be): self-collision skips them. -1 padding.
     edges: int32 [E, 2], each undirected edge once (for strain metrics), padding [0, 0].
     edge_list_mask: bool [E].
+    tri_nbr: int32 [V, Kt, 2], for each vertex c its incident triangles (c, a, b) as (a, b).
+    tri_len: float32 [V, Kt, 3], rest lengths |ab|, |ac|, |bc| (geodesic tethers).
+    tri_mask: bool [V, Kt].
     faces: int32 [F, 3], padding [0, 0, 0].
     face_mask: bool [F].
     params: SimParams.
@@ -64,6 +67,9 @@ class ClothModel:
   exclude_nbr: jax.Array
   edges: jax.Array
   edge_list_mask: jax.Array
+  tri_nbr: jax.Array
+  tri_len: jax.Array
+  tri_mask: jax.Array
   faces: jax.Array
   face_mask: jax.Array
   params: SimParams
@@ -127,9 +133,11 @@ def mesh_edges(faces: np.ndarray) -> np.ndarray:
 def build_model(vertices, faces, params: SimParams | None = None, *,
                 vertex_capacity: int | None = None, edge_valence: int | None = None,
                 bend_valence: int | None = None, exclude_valence: int | None = None,
+                triangle_valence: int | None = None,
                 edge_capacity: int | None = None, face_capacity: int | None = None,
                 cell_capacity: int | None = None, neighbour_capacity: int | None = None,
-                capacity_factor: float = 1.25) -> ClothModel:
+                capacity_factor: float = 1.25, min_cell_capacity: int = 8,
+                min_neighbour_capacity: int = 16) -> ClothModel:
   """Builds a `ClothModel` from a triangle mesh (host side, NumPy).
 
   Args:
@@ -138,8 +146,9 @@ def build_model(vertices, faces, params: SimParams | None = None, *,
     params: SimParams (defaults if None).
     vertex_capacity ... face_capacity: pad to these sizes (default: the mesh's own).
     cell_capacity, neighbour_capacity: self-collision capacities; default: the occupancy
-      measured on the rest mesh x `capacity_factor` (jax-md style; a fold raises the
-      occupancy, which sets an overflow bit: see `driver.rollout_with_retry`).
+      measured on the rest mesh x `capacity_factor` (jax-md style), at least the min_*
+      floors (a flat rest mesh under-counts the layers of a fold). A fold that needs more
+      sets an overflow bit: see `driver.rollout_with_retry`.
   Returns:
     ClothModel (unbatched).
   Raises:
@@ -185,6 +194,7 @@ def build_model(vertices, faces, params: SimParams | None = None, *,
 
   pos = np.zeros((cap, 3))
   pos[:nv] = v
+  tri_nbr, tri_len, tri_mask = tether.incident_triangles(v, f, cap, triangle_valence)
   edge_rest = np.linalg.norm(pos[edge_nbr] - pos[:, None, :], axis=-1) * edge_mask
   bend_rest = np.linalg.norm(pos[bend_nbr] - pos[:, None, :], axis=-1) * bend_mask
 
@@ -210,9 +220,10 @@ def build_model(vertices, faces, params: SimParams | None = None, *,
   hash_size = collision.hash_size_for(cap)
   occ_cell, occ_nbr = collision.measure_occupancy(pos[:nv], cutoff, hash_size,
                                                   exclude_nbr[:nv])
-  cell_cap = int(cell_capacity) if cell_capacity else max(2, int(np.ceil(occ_cell * capacity_factor)))
+  cell_cap = int(cell_capacity) if cell_capacity else max(
+      int(min_cell_capacity), int(np.ceil(occ_cell * capacity_factor)))
   nbr_cap = int(neighbour_capacity) if neighbour_capacity else max(
-      4, int(np.ceil(occ_nbr * capacity_factor)))
+      int(min_neighbour_capacity), int(np.ceil(occ_nbr * capacity_factor)))
 
   f32 = lambda a: jnp.asarray(a, jnp.float32)
   return ClothModel(
@@ -222,6 +233,7 @@ def build_model(vertices, faces, params: SimParams | None = None, *,
       bend_nbr=jnp.asarray(bend_nbr), bend_rest=f32(bend_rest), bend_mask=jnp.asarray(bend_mask),
       exclude_nbr=jnp.asarray(exclude_nbr),
       edges=jnp.asarray(edges_p), edge_list_mask=jnp.asarray(np.arange(ecap) < len(edges)),
+      tri_nbr=jnp.asarray(tri_nbr), tri_len=f32(tri_len), tri_mask=jnp.asarray(tri_mask),
       faces=jnp.asarray(faces_p), face_mask=jnp.asarray(np.arange(fcap) < len(f)),
       params=jax.tree.map(f32, params),
       cell_capacity=cell_cap, neighbour_capacity=nbr_cap, hash_size=hash_size)
@@ -235,7 +247,8 @@ def _mesh_of(item):
 
 
 def build_batch(meshes: Sequence, params: SimParams | None = None, *,
-                capacity_factor: float = 1.25, **capacities) -> tuple[ClothModel, np.ndarray]:
+                capacity_factor: float = 1.25, min_cell_capacity: int = 8,
+                min_neighbour_capacity: int = 16, **capacities) -> tuple[ClothModel, np.ndarray]:
   """Pads a list of garments (or (vertices, faces) pairs) to one capacity and stacks them.
 
   Returns:
@@ -245,12 +258,15 @@ def build_batch(meshes: Sequence, params: SimParams | None = None, *,
   if len(meshes) == 0:
     raise ValueError("build_batch: empty list of meshes")
   params = params or SimParams()
-  singles = [build_model(*_mesh_of(m), params, capacity_factor=capacity_factor) for m in meshes]
+  singles = [build_model(*_mesh_of(m), params, capacity_factor=capacity_factor,
+                         min_cell_capacity=min_cell_capacity,
+                         min_neighbour_capacity=min_neighbour_capacity) for m in meshes]
   caps = dict(
       vertex_capacity=max(m.rest_positions.shape[0] for m in singles),
       edge_valence=max(m.edge_nbr.shape[1] for m in singles),
       bend_valence=max(m.bend_nbr.shape[1] for m in singles),
       exclude_valence=max(m.exclude_nbr.shape[1] for m in singles),
+      triangle_valence=max(m.tri_nbr.shape[1] for m in singles),
       edge_capacity=max(m.edges.shape[0] for m in singles),
       face_capacity=max(m.faces.shape[0] for m in singles),
       cell_capacity=max(m.cell_capacity for m in singles),

@@ -25,6 +25,9 @@ class SimParams:
     iterations: constraint iterations per substep (static).
     collision_every: substeps between two rebuilds of the self-collision neighbour list
       (static); `substeps` must be divisible by it.
+    tether_iterations: geodesic-distance sweeps per step for the tethers of held vertices
+      (static; 0 disables tethers). A sweep advances the distance front by about one edge.
+    contact_passes: alternating self-collision / table passes per iteration (static).
     gravity: float32 [3], m/s^2.
     density: kg/m^2 of one cloth layer (cotton about 0.15-0.2).
     stretch_compliance: XPBD compliance of the edge (stretch and shear) constraints, m/N.
@@ -52,11 +55,13 @@ class SimParams:
   substeps: int = struct.field(pytree_node=False, default=15)
   iterations: int = struct.field(pytree_node=False, default=1)
   collision_every: int = struct.field(pytree_node=False, default=5)
+  tether_iterations: int = struct.field(pytree_node=False, default=4)
+  contact_passes: int = struct.field(pytree_node=False, default=2)
   gravity: jnp.ndarray = struct.field(default_factory=lambda: jnp.array([0.0, 0.0, -9.81], jnp.float32))
   density: float = 0.18
   stretch_compliance: float = 0.0
-  bend_compliance: float = 2e-2
-  relaxation: float = 1.5
+  bend_compliance: float = 0.3
+  relaxation: float = 1.0
   damping: float = 1.0
   max_speed: float = 8.0
   table_height: float = 0.0
@@ -69,7 +74,8 @@ class SimParams:
 
   def validate(self) -> "SimParams":
     """Raises ValueError naming the first bad field; returns self."""
-    if int(self.substeps) < 1 or int(self.iterations) < 1 or int(self.collision_every) < 1:
+    if (int(self.substeps) < 1 or int(self.iterations) < 1 or int(self.collision_every) < 1
+        or int(self.tether_iterations) < 0 or int(self.contact_passes) < 1):
       raise ValueError(
           f"SimParams: substeps ({self.substeps}), iterations ({self.iterations}) and "
           f"collision_every ({self.collision_every}) must be >= 1")

@@ -44,6 +44,9 @@ class ClothState:
     velocities: float32 [V, 3] (m/s).
     grasp_owner: int32 [V], the gripper holding each vertex, -1 when free.
     grasp_offset: float32 [V, 3], vertex position minus gripper position when grabbed.
+    tether_dist: float32 [G, V], geodesic rest distance (an upper bound) of each vertex
+      to its anchor, the nearest vertex held by gripper g (1e9: not reached / not held).
+    tether_anchor: int32 [G, V], that anchor vertex.
     gripper_pos: float32 [G, 3], the last commanded gripper positions.
     gripper_on: bool [G], the last commanded gripper states.
     error_bits: int32 [], OR of the bits above since `init`.
@@ -56,6 +59,8 @@ class ClothState:
   velocities: jax.Array
   grasp_owner: jax.Array
   grasp_offset: jax.Array
+  tether_dist: jax.Array
+  tether_anchor: jax.Array
   gripper_pos: jax.Array
   gripper_on: jax.Array
   error_bits: jax.Array
@@ -64,7 +69,8 @@ class ClothState:
   time: jax.Array
 
 
-def init(model, positions=None, velocities=None, num_grippers: int = NUM_GRIPPERS) -> ClothState:
+def init(model, positions=None, velocities=None, num_grippers: int = NUM_GRIPPERS,
+         separate_iterations: int = 0) -> ClothState:
   """Initial state of an unbatched model: at rest at `positions` (default: rest shape).
 
   Args:
@@ -72,6 +78,9 @@ def init(model, positions=None, velocities=None, num_grippers: int = NUM_GRIPPER
     positions: float [n, 3] with n <= vertex capacity; rows past n keep the rest (padding)
       positions.
     velocities: float [n, 3] or None (zero).
+    separate_iterations: static; > 0 first pushes apart vertex pairs closer than the
+      collision distance (e.g. garment layers meshed a few mm apart) by that many
+      position-only projections (`collision.separate`), so the first steps do not pop.
   """
   cap = model.rest_positions.shape[-2]
   x = model.rest_positions
@@ -80,6 +89,9 @@ def init(model, positions=None, velocities=None, num_grippers: int = NUM_GRIPPER
     if positions.ndim != 2 or positions.shape[-1] != 3 or positions.shape[0] > cap:
       raise ValueError(f"init: positions must be [n <= {cap}, 3], got {positions.shape}")
     x = x.at[:positions.shape[0]].set(positions)
+  if separate_iterations:
+    from mfjax.sim.collision import separate
+    x = separate(model, x, separate_iterations)
   v = jnp.zeros_like(x)
   if velocities is not None:
     velocities = jnp.asarray(velocities, jnp.float32)
@@ -89,6 +101,8 @@ def init(model, positions=None, velocities=None, num_grippers: int = NUM_GRIPPER
   return ClothState(
       positions=x, velocities=v,
       grasp_owner=jnp.full((cap,), -1, jnp.int32), grasp_offset=jnp.zeros_like(x),
+      tether_dist=jnp.full((num_grippers, cap), 1e9, jnp.float32),
+      tether_anchor=jnp.tile(jnp.arange(cap, dtype=jnp.int32), (num_grippers, 1)),
       gripper_pos=jnp.zeros((num_grippers, 3), jnp.float32),
       gripper_on=jnp.zeros((num_grippers,), bool),
       error_bits=jnp.zeros((), jnp.int32), max_cell_occupancy=jnp.zeros((), jnp.int32),

@@ -13,12 +13,12 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from mfjax.sim import collision, grasp, stretch, table
+from mfjax.sim import collision, grasp, stretch, table, tether
 from mfjax.sim.state import (CELL_OVERFLOW, NEIGHBOUR_OVERFLOW, NONFINITE, SKIN_EXCEEDED,
                              ClothState, Control)
 
 
-def _solve(model, x, x0, w, nbr, nbr_mask, h, self_collision):
+def _solve(model, x, x0, w, nbr, nbr_mask, tdist, tanchor, h, self_collision):
   p = model.params
   om = p.relaxation
   lam_e = jnp.zeros_like(model.edge_rest)
@@ -29,11 +29,16 @@ def _solve(model, x, x0, w, nbr, nbr_mask, h, self_collision):
     dxb, cb, lam_b = stretch.distance_corrections(
         x, w, model.bend_nbr, model.bend_rest, model.bend_mask, p.bend_compliance / h**2, lam_b)
     x = x + om * (dxe / jnp.maximum(ce, 1.0)[:, None] + dxb / jnp.maximum(cb, 1.0)[:, None])
-    if self_collision:
-      dxc, cc = collision.collision_corrections(x, x0, w, nbr, nbr_mask, p.collision_distance,
-                                                p.self_friction)
-      x = x + om * dxc / jnp.maximum(cc, 1.0)[:, None]
-    x = table.table_contact(x, x0, w, p.table_height, p.friction_static, p.friction_kinetic)
+    if p.tether_iterations:
+      x = tether.project_tethers(x, w, tdist, tanchor)
+    # Contacts are few per vertex and one side often rests on the table: sum their
+    # corrections (no averaging) and alternate with the table projection.
+    for _ in range(p.contact_passes if self_collision else 1):
+      if self_collision:
+        dxc, _ = collision.collision_corrections(x, x0, w, nbr, nbr_mask,
+                                                 p.collision_distance, p.self_friction)
+        x = x + dxc
+      x = table.table_contact(x, x0, w, p.table_height, p.friction_static, p.friction_kinetic)
   return x
 
 
@@ -53,8 +58,13 @@ def step(model, state: ClothState, control: Control, self_collision: bool = True
   n = p.substeps
   every = p.collision_every
   h = p.dt / n
-  owner, offset, start_pos = grasp.update_grasp(state, control, model.vertex_mask,
-                                                p.grasp_radius)
+  owner, offset, tdist, tanchor, start_pos = grasp.update_grasp(
+      state, control, model.vertex_mask, p.grasp_radius)
+  for _ in range(p.tether_iterations):
+    for g in range(tdist.shape[0]):
+      dg, ag = tether.eikonal_sweep(tdist[g], tanchor[g], model.tri_nbr, model.tri_len,
+                                    model.tri_mask)
+      tdist, tanchor = tdist.at[g].set(dg), tanchor.at[g].set(ag)
   end_pos = control.gripper_pos.astype(jnp.float32)
   w = jnp.where(owner >= 0, 0.0, model.inv_mass)
   free = (w > 0.0)[:, None]
@@ -70,7 +80,7 @@ def step(model, state: ClothState, control: Control, self_collision: bool = True
     too_fast = speed > p.max_speed
     v = jnp.where(too_fast, v * (p.max_speed / speed), v)
     xp = grasp.kinematic_positions(x + h * v, owner, offset, gp)
-    xn = _solve(model, xp, x, w, nbr, nbr_mask, h, self_collision)
+    xn = _solve(model, xp, x, w, nbr, nbr_mask, tdist, tanchor, h, self_collision)
     v = (xn - x) / h * decay
     bad = jnp.any(too_fast) | ~jnp.all(jnp.isfinite(xn))
     bits = bits | jnp.where(bad, NONFINITE, 0)
@@ -103,6 +113,7 @@ def step(model, state: ClothState, control: Control, self_collision: bool = True
   (x, v, bits, max_cell, max_nbr), _ = jax.lax.scan(chunk, init, jnp.arange(n // every))
   return state.replace(
       positions=x, velocities=v, grasp_owner=owner, grasp_offset=offset,
+      tether_dist=tdist, tether_anchor=tanchor,
       gripper_pos=end_pos, gripper_on=control.gripper_on.astype(bool), error_bits=bits,
       max_cell_occupancy=max_cell, max_neighbours=max_nbr, time=state.time + p.dt)
 

@@ -1,0 +1,106 @@
+"""Long-range attachments (tethers, Kim, Chentanez & Mueller 2012) from held vertices.
+
+A local Jacobi solver cannot carry the weight of a hanging garment through the few edges
+next to the gripper without large strain (the correction per substep is local, the load
+is global). An inextensible cloth cannot be farther from a held vertex than its geodesic
+rest distance, so every free vertex gets a unilateral constraint |x_i - x_anchor| <= d_i
+to its nearest held vertex (its anchor): the load is carried directly and the edges stay
+near rest. The triangle (virtual-source) update is used only when both known corners
+share an anchor (mixing two sources would under-estimate the distance to either);
+otherwise the edge paths give an upper bound, so a tether is never too short.
+
+d_i is the intrinsic geodesic rest distance, computed under jit by a Jacobi fast-iterative
+eikonal solve on the rest triangles (exact virtual-source unfolding of each triangle, edge
+paths as fallback), `tether_iterations` sweeps per step starting on the grasp's rising
+edge. Until a vertex is reached its distance is +inf (no tether); intermediate values are
+upper bounds, so a tether never pulls tighter than the cloth's true geodesic distance.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mfjax.sim.stretch import safe_norm
+
+FAR = 1e9
+
+
+def incident_triangles(vertices: np.ndarray, faces: np.ndarray, capacity: int,
+                       width: int | None = None):
+  """Host side: per vertex c its triangles (c, a, b) as (a, b) and lengths |ab|, |ac|, |bc|.
+
+  Returns (tri_nbr int32 [capacity, Kt, 2] (self padding), tri_len float32 [capacity, Kt, 3],
+  tri_mask bool [capacity, Kt]).
+  """
+  lists = [[] for _ in range(len(vertices))]
+  for tri in faces:
+    for k in range(3):
+      c, a, b = int(tri[k]), int(tri[(k + 1) % 3]), int(tri[(k + 2) % 3])
+      lists[c].append((a, b))
+  need = max(len(r) for r in lists)
+  kt = need if width is None else int(width)
+  if kt < need:
+    raise ValueError(f"incident_triangles: width {kt} < needed {need}")
+  nbr = np.tile(np.arange(capacity, dtype=np.int32)[:, None, None], (1, kt, 2))
+  length = np.ones((capacity, kt, 3), np.float32)
+  mask = np.zeros((capacity, kt), bool)
+  v = np.asarray(vertices, np.float64)
+  for c, row in enumerate(lists):
+    for s, (a, b) in enumerate(row):
+      nbr[c, s] = (a, b)
+      length[c, s] = (np.linalg.norm(v[a] - v[b]), np.linalg.norm(v[a] - v[c]),
+                      np.linalg.norm(v[b] - v[c]))
+      mask[c, s] = True
+  return nbr, length, mask
+
+
+def eikonal_sweep(dist: jax.Array, anchor: jax.Array, tri_nbr: jax.Array, tri_len: jax.Array,
+                  tri_mask: jax.Array) -> tuple[jax.Array, jax.Array]:
+  """One Jacobi sweep of the distance field to the nearest source.
+
+  Args:
+    dist: float32 [V] current upper bounds (FAR: unknown); anchor: int32 [V] the source
+      each distance is measured to; tri_*: the model's incident-triangle lists.
+  Returns:
+    (dist, anchor) after the sweep; dist never increases.
+  """
+  a, b = tri_nbr[..., 0], tri_nbr[..., 1]
+  da, db = dist[a], dist[b]                              # [V, Kt]
+  lab, lac, lbc = tri_len[..., 0], tri_len[..., 1], tri_len[..., 2]
+  # Unfold: a = (0, 0), b = (lab, 0), c above ab; virtual source S below ab.
+  cx = (lac ** 2 - lbc ** 2 + lab ** 2) / (2 * lab)
+  cy = jnp.sqrt(jnp.maximum(lac ** 2 - cx ** 2, 1e-20))
+  reach = (da < FAR) & (db < FAR)
+  dda = jnp.where(reach, da, 0.0)
+  ddb = jnp.where(reach, db, 0.0)
+  sx = (dda ** 2 - ddb ** 2 + lab ** 2) / (2 * lab)
+  sy2 = dda ** 2 - sx ** 2
+  sy = -jnp.sqrt(jnp.maximum(sy2, 1e-20))
+  t = -sy / (cy - sy)
+  xint = sx + t * (cx - sx)
+  same = anchor[a] == anchor[b]
+  ok = reach & same & (sy2 > 0.0) & (xint >= 0.0) & (xint <= lab)
+  d_tri = jnp.where(ok, jnp.sqrt((cx - sx) ** 2 + (cy - sy) ** 2), FAR)
+  via_a = jnp.where(da < FAR, da + lac, FAR)
+  via_b = jnp.where(db < FAR, db + lbc, FAR)
+  cand = jnp.minimum(d_tri, jnp.minimum(via_a, via_b))
+  cand = jnp.where(tri_mask, cand, FAR)
+  anc = jnp.where(ok | (via_a <= via_b), anchor[a], anchor[b])
+  best = jnp.argmin(cand, axis=1)
+  dbest = jnp.take_along_axis(cand, best[:, None], axis=1)[:, 0]
+  abest = jnp.take_along_axis(anc, best[:, None], axis=1)[:, 0]
+  better = dbest < dist
+  return jnp.where(better, dbest, dist), jnp.where(better, abest, anchor)
+
+
+def project_tethers(x: jax.Array, w: jax.Array, dist: jax.Array, anchor: jax.Array) -> jax.Array:
+  """Moves each free vertex back inside its tether spheres. dist, anchor: [G, V]."""
+  for g in range(dist.shape[0]):
+    p = x[anchor[g]]
+    d = x - p
+    r = safe_norm(d)
+    over = (w > 0.0) & (dist[g] < FAR) & (r > dist[g])
+    x = jnp.where(over[:, None], p + d * (dist[g] / r)[:, None], x)
+  return x
