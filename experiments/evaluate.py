@@ -1,0 +1,237 @@
+"""The paper's tables in our simulator: Table I (categories, held-out and zero-shot
+garments), Table II (seen vs unseen instruction phrasings), Table III (ablations).
+
+  python -m experiments.evaluate --out DIR [--quick] [--data DATASET] [--garments N]
+      [--meshes DIR_OF_OBJS] [--cvae STEM] [--contact STEM]
+
+Writes DIR/tables.md, DIR/table1.csv, DIR/table2.csv, DIR/table3.csv, DIR/episodes.jsonl
+(one line per folded garment) and DIR/final_states.png (contact sheet). Success
+thresholds (mfjax.metrics.SUCCESS_THRESHOLDS) are printed beside every success rate.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+CATS = ("no-sleeve", "short-sleeve", "long-sleeve", "pants")
+# Table III rows: name -> LoopConfig overrides.
+ABLATIONS = {
+    "Ours (re-plan every 10 frames)": dict(mode="full", replan_frames=10, max_replans=4),
+    "Ours-5frames": dict(mode="full", replan_frames=5, max_replans=8),
+    "Ours-15frames": dict(mode="full", replan_frames=15, max_replans=3),
+    "Ours-NextStep": dict(mode="next_step", replan_frames=10, max_replans=4),
+    "Ours w/o contact model": dict(mode="no_contact", replan_frames=10, max_replans=4),
+    "Ours w/o closed loop": dict(mode="open_loop", replan_frames=10, max_replans=2),
+}
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(prog="python -m experiments.evaluate", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", required=True)
+    p.add_argument("--quick", action="store_true", help="a small CPU version (CI)")
+    p.add_argument("--data", help="dataset dir: its held-out garments are evaluated")
+    p.add_argument("--garments", type=int, default=None, help="garments per category")
+    p.add_argument("--categories", default=",".join(CATS))
+    p.add_argument("--meshes", help="folder of OBJ/PLY/GLB garments for the zero-shot table")
+    p.add_argument("--cvae")
+    p.add_argument("--contact")
+    p.add_argument("--batch", type=int, default=32)
+    p.add_argument("--seed", type=int, default=1234)
+    p.add_argument("--resolution", type=int, default=2000)
+    p.add_argument("--no-ablations", action="store_true")
+    return p.parse_args(argv)
+
+
+def held_out_garments(args, category: str, n: int):
+    """Test-split garments of the dataset (rebuilt from its config), else fresh ones."""
+    from mfjax.garments import procedural, sample_garments
+    if args.data:
+        from mfjax.folding import generate as gen
+        with open(os.path.join(args.data, "config.json")) as f:
+            cfg = json.load(f)["config"]
+        config = gen.GenConfig(**{k: v for k, v in cfg.items() if k in gen.GenConfig.__dataclass_fields__})
+        params = gen.garment_params(config, category)
+        base = gen.CATEGORY_ID_BASE * CATS.index(category)
+        test = [i for i in range(len(params)) if (base + i) % config.test_every == 0][:n]
+        return [procedural.build_garment(category, params[i], resolution=config.resolution,
+                                         name=f"{category}-{i:05d}") for i in test]
+    return sample_garments(args.seed, category, n, resolution=args.resolution)
+
+
+def zero_shot_garments(args, category: str, n: int):
+    """Garments from parameter ranges outside the training distribution.
+
+    Every length and width of the sampled parameter vector is scaled by 1.2 or 0.8 (the
+    training distribution's ranges are the sampler's); vectors whose outline becomes
+    invalid are skipped.
+    """
+    from mfjax.garments import procedural
+    rng = np.random.default_rng(args.seed + 7)
+    out = []
+    vecs = procedural.sample_params(args.seed + 99, category, 4 * n)
+    for j, v in enumerate(vecs):
+        if len(out) == n:
+            break
+        v = np.array(v, np.float64)
+        scale = 1.2 if rng.random() < 0.5 else 0.8
+        v[1:] = v[1:] * np.where(np.abs(v[1:]) > 0.05, scale, 1.0)  # metres-sized entries
+        try:
+            out.append(procedural.build_garment(category, v, resolution=args.resolution,
+                                                name=f"zeroshot-{category}-{j:04d}"))
+        except ValueError:
+            continue
+    return out
+
+
+def rate(xs):
+    return float(np.mean(xs)) if len(xs) else float("nan")
+
+
+def summarize(rows):
+    return {"n": len(rows), "rectangularity": rate([r["rectangularity"] for r in rows]),
+            "area_ratio": rate([r["area_ratio"] for r in rows]),
+            "success": rate([r["success"] for r in rows])}
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    from mfjax import metrics, render
+    from mfjax.control import episode
+    from mfjax.control.closed_loop import LoopConfig
+    from mfjax.language import InstructionError, sample_instruction, stages_for
+    from tqdm import tqdm
+
+    cats = [c for c in args.categories.split(",") if c]
+    n = args.garments or (2 if args.quick else 50)
+    os.makedirs(args.out, exist_ok=True)
+    planner = episode.load_planner(args.cvae, args.contact)
+    ablations = {} if args.no_ablations else dict(ABLATIONS)
+    if args.quick:
+        ablations = {k: v for k, v in ablations.items() if k in (
+            "Ours (re-plan every 10 frames)", "Ours w/o closed loop")}
+    episodes = open(os.path.join(args.out, "episodes.jsonl"), "w")
+    finals, titles = [], []
+    t0 = time.time()
+
+    def run(garments, category, instruction, cfg_kw, tag, oracle_finals=None):
+        stages = episode.plan_stages(instruction, category)
+        config = LoopConfig(**cfg_kw).validate()
+        rows = []
+        for s in range(0, len(garments), args.batch):
+            chunk = garments[s:s + args.batch]
+            out = episode.run_closed_loop(planner, chunk, stages, seed=args.seed + s, config=config)
+            for b, g in enumerate(chunk):
+                ref = None if oracle_finals is None else oracle_finals[g.name]
+                r = episode.score(category, g, out["final"][b], ref)
+                r.update(garment=g.name, category=category, table=tag, instruction=instruction,
+                         task_ids=stages.task_ids)
+                episodes.write(json.dumps(r) + "\n")
+                rows.append(r)
+                if tag == "I-held-out" and b == 0:
+                    finals.append(out["final"][b][: g.num_vertices])
+                    titles.append(f"{category} {'ok' if r['success'] else 'fail'}")
+        return rows
+
+    default_text = {c: ", then ".join(
+        sample_instruction(t, 0, "seen") for t in stages_for(c)) for c in CATS}
+    table1, table2, table3 = [], [], []
+    for c in tqdm(cats, desc="categories"):
+        held = held_out_garments(args, c, n)
+        oracle = episode.run_oracle(held, stages_for(c))
+        oracle_finals = {g.name: oracle["final"][b] for b, g in enumerate(held)}
+        orows = [episode.score(c, g, oracle["final"][b]) for b, g in enumerate(held)]
+        table1.append({"category": c, "set": "oracle (heuristic)", **summarize(orows)})
+        rows = run(held, c, default_text[c], ABLATIONS["Ours (re-plan every 10 frames)"],
+                   "I-held-out", oracle_finals)
+        table1.append({"category": c, "set": "held-out garments", **summarize(rows),
+                       "iou_with_oracle": rate([r["iou"] for r in rows])})
+        zs = zero_shot_garments(args, c, n)
+        if zs:
+            rows = run(zs, c, default_text[c], ABLATIONS["Ours (re-plan every 10 frames)"], "I-zero-shot")
+            table1.append({"category": c, "set": "zero-shot (out-of-range shapes)", **summarize(rows)})
+        # Table II: the same garments, instructions phrased with seen vs unseen templates.
+        for split in ("seen", "unseen"):
+            rows = []
+            for j, g in enumerate(held):
+                text = ", then ".join(sample_instruction(t, args.seed + j, split) for t in stages_for(c))
+                try:
+                    rows += run([g], c, text, ABLATIONS["Ours (re-plan every 10 frames)"], f"II-{split}")
+                except InstructionError as e:
+                    rows.append({"rectangularity": 0.0, "area_ratio": 1.0, "success": False,
+                                 "error": str(e)})
+            table2.append({"category": c, "phrasing": split, **summarize(rows)})
+        for name, kw in ablations.items():
+            rows = run(held, c, default_text[c], kw, f"III-{name}")
+            table3.append({"category": c, "method": name, **summarize(rows)})
+    if args.meshes:
+        from mfjax.garments import load_garment
+        for fn in sorted(os.listdir(args.meshes)):
+            try:
+                g = load_garment(os.path.join(args.meshes, fn))
+            except ValueError as e:
+                print(f"skip {fn}: {e}", file=sys.stderr)
+                continue
+            rows = run([g], g.category, default_text[g.category],
+                       ABLATIONS["Ours (re-plan every 10 frames)"], "I-meshes")
+            table1.append({"category": g.category, "set": f"mesh {fn}", **summarize(rows)})
+    episodes.close()
+
+    def write_csv(name, rows):
+        if not rows:
+            return
+        keys = sorted({k for r in rows for k in r})
+        with open(os.path.join(args.out, name), "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=keys)
+            w.writeheader()
+            w.writerows(rows)
+
+    write_csv("table1.csv", table1)
+    write_csv("table2.csv", table2)
+    write_csv("table3.csv", table3)
+    th = metrics.SUCCESS_THRESHOLDS
+
+    def md(rows, cols):
+        head = "| " + " | ".join(cols) + " |\n|" + "---|" * len(cols) + "\n"
+        body = ""
+        for r in rows:
+            cells = []
+            for c in cols:
+                v = r.get(c, "")
+                if c == "success" and "category" in r:
+                    t = th[r["category"]]
+                    v = (f"{v:.2f} (rect ≥ {t['min_rectangularity']}, "
+                         f"area ≤ {t['max_area_ratio']})")
+                elif isinstance(v, float):
+                    v = f"{v:.3f}"
+                cells.append(str(v))
+            body += "| " + " | ".join(cells) + " |\n"
+        return head + body
+
+    text = "# mfjax evaluation\n\n"
+    text += (f"Garments per category: {n}; seed {args.seed}; "
+             f"{'quick (CPU) run' if args.quick else 'full run'}; {time.time() - t0:.0f} s.\n\n")
+    text += "## Table I: categories\n\n" + md(table1, ["category", "set", "n", "rectangularity",
+                                                     "area_ratio", "success", "iou_with_oracle"])
+    text += "\n## Table II: seen vs unseen instruction phrasings\n\n" + md(
+        table2, ["category", "phrasing", "n", "rectangularity", "area_ratio", "success"])
+    if table3:
+        text += "\n## Table III: ablations\n\n" + md(
+            table3, ["category", "method", "n", "rectangularity", "area_ratio", "success"])
+    with open(os.path.join(args.out, "tables.md"), "w") as f:
+        f.write(text)
+    if finals:
+        render.render_contact_sheet(finals, os.path.join(args.out, "final_states.png"), titles)
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
