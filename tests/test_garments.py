@@ -426,3 +426,13 @@ def test_import_ignores_small_holes(tmp_path):
     h = load_garment(path, remesh=False)
     assert h.category == "short-sleeve"
     assert _keypoint_error(g, h) < 1e-5
+
+
+def test_import_classifies_category(tmp_path, garments):
+    """Category from shape alone, for 12 garments of each category (z-up file, 10x)."""
+    for cat in CATEGORIES:
+        for i, g in enumerate(garments[cat][:12]):
+            p = save_garment_obj(g, tmp_path / f"{cat}{i}.obj", up="z", scale=10.0)
+            h = load_garment(p, remesh=False)
+            assert h.category == cat, (g.name, h.category)
+            assert _keypoint_error(g, h) < 1e-4

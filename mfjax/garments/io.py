@@ -11,9 +11,10 @@ CLOTH3D) into a `Garment` in the mfjax frame:
      (X, Y, Z) -> (X, -Z, Y), the inverse of the usual z-up -> y-up export, so file +Y
      becomes +z; a z-up file is kept;
   4. openings = boundary loops (when there are too many, loops that touch no seam are
-     ignored as holes). Tops have 4 (the hem is the longest; the neck is the one
-     on the hem's symmetry axis; the other two are cuffs or armholes), pants 3 (the waist
-     is the longest). The garment is turned in the table plane so that the neck/waist
+     ignored as holes). The left/right openings are the pair of loops of most similar
+     length (mirror images). Tops have 4: of the other two the hem is the straighter
+     (loop length / twice its end-to-end distance), the neck the curved one. Pants have 3:
+     two leg cuffs and the waist. The garment is turned in the table plane so that the neck/waist
      points to +y; the category, when not given, is classified from the loops;
   5. scale: a garment whose largest extent is outside [0.15, 3] m is converted by the
      unit factor (0.001, 0.01, 0.0254, 0.1, 10, 100, 1000) that brings it closest to a
@@ -179,22 +180,25 @@ def _identify_openings(v: np.ndarray, faces: np.ndarray, category: str | None, w
                            "(boundary loops); expected 3 (pants) or 4 (tops)")
     lengths = np.array([_loop_length(v, lp) for lp in loops])
     cent = np.array([v[lp, :2].mean(0) for lp in loops])
-    main = int(np.argmax(lengths))
-    others = [i for i in range(n) if i != main]
-    if n == 3:  # pants: waist is the longest; up = cuffs' midpoint -> waist
-        up = cent[main] - cent[others].mean(0)
-        return "pants", {"waist": loops[main], "cuffs": [loops[i] for i in others]}, up
-    # tops: hem is the longest. The neck lies on the hem's symmetry axis: of the other three
-    # loops, the two cuffs/armholes are the mirror pair about that axis.
-    hem = loops[main]
-    hp = v[hem, :2]
-    hem_dir = hp[np.argmax(np.linalg.norm(hp - hp.mean(0), axis=1))] - hp.mean(0)
-    hem_dir /= np.linalg.norm(hem_dir) + 1e-30
-    along = (cent[others] - cent[main]) @ hem_dir
-    neck_i = others[int(np.argmin(np.abs(along)))]
-    side = [i for i in others if i != neck_i]
-    up = cent[neck_i] - cent[main]
-    return "top", {"hem": hem, "neck": loops[neck_i], "sides": [loops[i] for i in side]}, up
+    # The left/right openings (cuffs, armholes, leg cuffs) are mirror images: the pair of
+    # loops with the most similar lengths.
+    pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
+    pi, pj = min(pairs, key=lambda ij: abs(lengths[ij[0]] - lengths[ij[1]])
+                 / max(lengths[ij[0]], lengths[ij[1]]))
+    rest = [k for k in range(n) if k not in (pi, pj)]
+    if n == 3:  # pants: up = the leg cuffs' midpoint -> waist
+        waist = rest[0]
+        up = cent[waist] - 0.5 * (cent[pi] + cent[pj])
+        return "pants", {"waist": loops[waist], "cuffs": [loops[pi], loops[pj]]}, up
+    # Tops: of the two loops on the symmetry axis the hem is the straight one (loop length
+    # ~ twice the distance between its ends); a neckline is curved (ratio >= ~1.2).
+    def straightness(k):
+        a, b = _loop_ends(v, loops[k])
+        return lengths[k] / (2 * np.linalg.norm(v[a, :2] - v[b, :2]) + 1e-30)
+    hem_i, neck_i = sorted(rest, key=straightness)
+    up = cent[neck_i] - cent[hem_i]
+    return "top", {"hem": loops[hem_i], "neck": loops[neck_i],
+                   "sides": [loops[pi], loops[pj]]}, up
 
 
 def _loop_ends(v, loop):
@@ -325,16 +329,22 @@ def infer_keypoints(vertices: np.ndarray, faces: np.ndarray, category: str,
 
 
 def _classify_top(v, openings) -> str:
-    """no-sleeve / short-sleeve / long-sleeve from the side openings."""
-    hem, neck, sides = openings["hem"], openings["neck"], openings["sides"]
-    height = v[:, 1].max() - v[:, 1].min()
-    # Armholes run vertically (their ends are far apart in y); cuffs are short across.
-    ext = []
+    """no-sleeve / short-sleeve / long-sleeve from the side openings.
+
+    Each side opening has an upper and a lower end (its two seam corners). An armhole's
+    upper end (the shoulder point) lies closer to the centre line than its lower end (the
+    armpit); a cuff, cut across a sleeve that points outwards and down, has its upper end
+    farther out than its lower end. Long and short sleeves differ in how far the cuff lies
+    from the neck, relative to the garment's height.
+    """
+    neck, sides = openings["neck"], openings["sides"]
+    height = np.ptp(v[:, 1])
+    outward = []
     for lp in sides:
         a, b = _loop_ends(v, lp)
-        ext.append(abs(v[a, 1] - v[b, 1]) / height)
-    if np.mean(ext) > 0.18 and all(abs(v[lp, 0].mean()) < 0.5 * np.ptp(v[hem, 0]) + 0.05 * height
-                                   for lp in sides):
+        lo, hi = (a, b) if v[a, 1] < v[b, 1] else (b, a)
+        outward.append(abs(v[hi, 0]) - abs(v[lo, 0]))
+    if np.mean(outward) < 0:
         return "no-sleeve"
     neck_top = v[neck, 1].max()
     reach = np.mean([np.linalg.norm(v[lp, :2].mean(0) - np.array([0.0, neck_top])) for lp in sides])
@@ -343,6 +353,8 @@ def _classify_top(v, openings) -> str:
 
 def _pick_scale(extent: float, category: str, where: str, rescale) -> float:
     lo, hi = PLAUSIBLE_EXTENT
+    if isinstance(rescale, str) and rescale == "typical":
+        return TYPICAL_EXTENT[category] / extent
     if rescale is not True and rescale not in ("auto",) and rescale is not False:
         s = float(rescale)
         if not s > 0:
@@ -394,7 +406,8 @@ def load_garment(path, category: str | None = None, resolution: int = DEFAULT_RE
       category: one of `CATEGORIES`, or None to classify it from its shape.
       resolution: target vertex count after remeshing (subdivide / decimate when the mesh
         has more than 1.5x or fewer than 1/1.5x as many).
-      rescale: "auto" (convert implausible sizes by a unit factor), False (raise on
+      rescale: "auto" (convert implausible sizes by a unit factor), "typical" (scale to
+        the category's typical largest extent, `TYPICAL_EXTENT`), False (raise on
         implausible sizes) or a number (multiply coordinates by it).
       remesh: False keeps the mesh's own resolution.
       z_bottom: height of the lowest point above the table (default 1 mm, where the
