@@ -156,7 +156,11 @@ def _alpha_triangles(p: np.ndarray, r: np.ndarray) -> np.ndarray:
 
 
 def _rasterize(p: np.ndarray, tris: np.ndarray, h: float, pad: int) -> tuple[np.ndarray, tuple[int, int]]:
-    """Cells (lattice of size h anchored at 0) whose centre lies in one of `tris`."""
+    """Cells (lattice of size h anchored at 0) whose centre lies in one of `tris`.
+
+    Scanline: for every (triangle, cell row) the span of the triangle at the row's centre
+    height is marked in a difference array; a cumulative sum along x fills the spans.
+    """
     used = p[np.unique(tris)]
     i0 = np.floor(used.min(axis=0) / h).astype(np.int64) - pad
     i1 = np.floor(used.max(axis=0) / h).astype(np.int64) + pad
@@ -164,37 +168,34 @@ def _rasterize(p: np.ndarray, tris: np.ndarray, h: float, pad: int) -> tuple[np.
     if int(shape[0]) * int(shape[1]) > MAX_CELLS:
         raise ValueError(f"points: covered region spans {shape.tolist()} cells of {h:.2e} m "
                          "(spread too large for its point spacing)")
-    mask = np.zeros(tuple(int(x) for x in shape), dtype=bool)
-    a, b, c = p[tris[:, 0]], p[tris[:, 1]], p[tris[:, 2]]
-    lo = np.ceil(np.minimum(np.minimum(a, b), c) / h - 0.5).astype(np.int64)
-    hi = np.floor(np.maximum(np.maximum(a, b), c) / h - 0.5).astype(np.int64)
-    nx = np.maximum(hi[:, 0] - lo[:, 0] + 1, 0)
-    ny = np.maximum(hi[:, 1] - lo[:, 1] + 1, 0)
-    count = nx * ny
-    # Chunk the (triangle, candidate cell) pairs to bound memory.
-    ends = np.cumsum(count)
-    chunk = 4_000_000
-    start_tri = 0
-    while start_tri < tris.shape[0]:
-        base = ends[start_tri - 1] if start_tri else 0
-        stop_tri = int(np.searchsorted(ends, base + chunk, side="right"))
-        stop_tri = max(stop_tri, start_tri + 1)
-        sel = np.arange(start_tri, stop_tri)
-        cnt = count[sel]
-        t = np.repeat(sel, cnt)
-        k = np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt)
-        ix = lo[t, 0] + k % nx[t]
-        iy = lo[t, 1] + k // nx[t]
-        cx, cy = (ix + 0.5) * h, (iy + 0.5) * h
-        ta, tb, tc = a[t], b[t], c[t]
-
-        def edge(u, v):
-            return (v[:, 0] - u[:, 0]) * (cy - u[:, 1]) - (v[:, 1] - u[:, 1]) * (cx - u[:, 0])
-
-        e1, e2, e3 = edge(ta, tb), edge(tb, tc), edge(tc, ta)
-        inside = ((e1 >= 0) & (e2 >= 0) & (e3 >= 0)) | ((e1 <= 0) & (e2 <= 0) & (e3 <= 0))
-        mask[ix[inside] - i0[0], iy[inside] - i0[1]] = True
-        start_tri = stop_tri
+    verts = p[tris]                                                   # [T, 3, 2]
+    ylo = np.ceil(verts[:, :, 1].min(axis=1) / h - 0.5).astype(np.int64)
+    yhi = np.floor(verts[:, :, 1].max(axis=1) / h - 0.5).astype(np.int64)
+    nrow = np.maximum(yhi - ylo + 1, 0)
+    t = np.repeat(np.arange(tris.shape[0]), nrow)
+    iy = ylo[t] + (np.arange(int(nrow.sum())) - np.repeat(np.cumsum(nrow) - nrow, nrow))
+    yc = (iy + 0.5) * h
+    xl = np.full(t.shape, np.inf)
+    xr = np.full(t.shape, -np.inf)
+    for e0, e1 in ((0, 1), (1, 2), (2, 0)):
+        a, b = verts[t, e0], verts[t, e1]
+        dy = b[:, 1] - a[:, 1]
+        lo_y, hi_y = np.minimum(a[:, 1], b[:, 1]), np.maximum(a[:, 1], b[:, 1])
+        hit = (yc >= lo_y) & (yc <= hi_y)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = np.where(dy != 0, (yc - a[:, 1]) / dy, 0.0)
+        x = a[:, 0] + u * (b[:, 0] - a[:, 0])
+        flat = hit & (dy == 0)   # a horizontal edge on the row: its whole extent
+        xl = np.where(hit, np.minimum(xl, np.where(flat, np.minimum(a[:, 0], b[:, 0]), x)), xl)
+        xr = np.where(hit, np.maximum(xr, np.where(flat, np.maximum(a[:, 0], b[:, 0]), x)), xr)
+    ix0 = np.ceil(xl / h - 0.5)
+    ix1 = np.floor(xr / h - 0.5)
+    ok = np.isfinite(ix0) & np.isfinite(ix1) & (ix1 >= ix0)
+    ix0, ix1, row = ix0[ok].astype(np.int64) - i0[0], ix1[ok].astype(np.int64) - i0[0], iy[ok] - i0[1]
+    diff = np.zeros((int(shape[0]) + 1, int(shape[1])), np.int32)
+    np.add.at(diff, (ix0, row), 1)
+    np.add.at(diff, (ix1 + 1, row), -1)
+    mask = np.cumsum(diff, axis=0)[:-1] > 0
     return mask, (int(i0[0]), int(i0[1]))
 
 

@@ -145,6 +145,31 @@ def test_iou_analytic():
     assert M.iou(q, q + [0.0, d]) == pytest.approx(lens / (2 * np.pi * r * r - lens), rel=0.02)
 
 
+def test_raster_matches_point_location():
+    # The scanline raster (cell centres inside kept triangles) against qhull's own point
+    # location of every cell centre in the same triangulation.
+    from scipy.spatial import Delaunay
+    q = M._as_points2d(rotate(uniform_points("L", 400), 0.3))
+    r = M._neighbour_radius(q)
+    kept = M._alpha_triangles(q, r)
+    h = M.point_spacing(q) / 8
+    mask, off = M._rasterize(q, kept, h, pad=2)
+    ij = np.stack(np.meshgrid(np.arange(mask.shape[0]), np.arange(mask.shape[1]), indexing="ij"), -1)
+    centres = (ij.reshape(-1, 2) + np.asarray(off) + 0.5) * h
+    tri = Delaunay(q)
+    n = q.shape[0]
+
+    def key(t):
+        t = np.sort(t, axis=1).astype(np.int64)
+        return (t[:, 0] * n + t[:, 1]) * n + t[:, 2]
+
+    loc = tri.find_simplex(centres)
+    kept_simplex = np.isin(key(tri.simplices), key(kept))
+    ref = ((loc >= 0) & kept_simplex[np.maximum(loc, 0)]).reshape(mask.shape)
+    assert ref.sum() > 1000
+    assert np.count_nonzero(ref != mask) <= 0.001 * ref.sum()
+
+
 def test_min_area_rectangle_vs_brute_force():
     rng = np.random.default_rng(3)
     for _ in range(5):
