@@ -60,9 +60,11 @@ from mfjax.garments.garment import CATEGORIES
 #   (~0.5) then bottom-up (~0.25; Table I: 0.26); 0.45 rejects a missing second fold.
 # * Rectangularity. A neat fold is a near-rectangle (Table I: 0.83-0.87 on average).
 #   0.70 rejects crumpled, slipped or diagonal folds (a triangle is 0.5, an L of three
-#   squares 0.75 is borderline) while tolerating the rounded edges of real cloth. A flat
-#   T-shirt scores ~0.65-0.75, so rectangularity alone does not say "folded": the area
-#   ratio does, and rectangularity says "neatly".
+#   squares 0.75 is borderline) while tolerating the rounded edges of real cloth. Flat
+#   garments (synthetic T shapes, mfjax.dataset.synthetic) score ~0.67-0.73 short-sleeve,
+#   ~0.46 long-sleeve and ~1.0 pants or no-sleeve (a crotch gap narrower than ~5 point
+#   spacings is bridged), so rectangularity alone does not say "folded": the area ratio
+#   does, and rectangularity says "neatly".
 SUCCESS_THRESHOLDS: dict[str, dict[str, float]] = {
     "no-sleeve": {"min_rectangularity": 0.70, "max_area_ratio": 0.55},
     "short-sleeve": {"min_rectangularity": 0.70, "max_area_ratio": 0.45},

@@ -177,6 +177,18 @@ def test_same_seed_same_bytes(dataset_root, tmp_path):
     assert a.keys() == b.keys() and a["shards/00000/trajectory.npy"] != b["shards/00000/trajectory.npy"]
 
 
+def test_write_from_stacked_batch(dataset_root, tmp_path, records):
+    root = str(tmp_path / "stacked")
+    w = ShardWriter(root, CONFIG)
+    chunks = [records[i:i + 4] for i in range(0, len(records), 4)]
+    for i, c in enumerate(chunks):
+        batch = {k: (np.stack([r[k] for r in c]) if k not in ("category", "task_id", "text")
+                     else [r[k] for r in c]) for k in c[0]}
+        w.write(i, batch)
+    w.finalize(len(chunks))
+    assert _tree_bytes(root) == _tree_bytes(dataset_root)
+
+
 def test_batches_deterministic_and_sharded(dataset_root):
     ds = TrajectoryDataset(dataset_root, "train")
     n = len(ds)

@@ -25,6 +25,18 @@ import numpy as np
 from mfjax.dataset import format as fmt
 
 
+def unstack(batch: dict[str, Any]) -> list[dict[str, Any]]:
+    """A dict of fields stacked on axis 0 -> a list of per-record dicts."""
+    try:
+        sizes = {k: len(v) for k, v in batch.items()}
+    except TypeError:
+        raise ValueError("a batch must hold sequences/arrays with a leading batch axis") from None
+    if len(set(sizes.values())) != 1:
+        raise ValueError(f"batch fields have different leading sizes: {sizes}")
+    n = next(iter(sizes.values()), 0)
+    return [{k: v[i] for k, v in batch.items()} for i in range(n)]
+
+
 def _shard_name(index: int) -> str:
     return f"{int(index):05d}"
 
@@ -95,15 +107,19 @@ class ShardWriter:
                 return False
         return True
 
-    def write(self, index: int, records: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    def write(self, index: int, records: Sequence[dict[str, Any]] | dict[str, Any]) -> dict[str, Any]:
         """Validate and write `records` as shard `index` (atomically). Returns the shard meta.
 
         Each record holds the array fields of `format.ARRAY_FIELDS` and the strings
-        `category`, `task_id`, `text`; the split is assigned from `garment_id`.
+        `category`, `task_id`, `text`; the split is assigned from `garment_id`. A dict of
+        fields stacked on a leading batch axis (e.g. a jitted generator's output, strings as
+        lists) is accepted too.
         """
         index = int(index)
         if index < 0:
             raise ValueError(f"shard index must be >= 0, got {index}")
+        if isinstance(records, dict):  # a batch: every field stacked on axis 0
+            records = unstack(records)
         records = list(records)
         if not records:
             raise ValueError(f"shard {index}: no records to write")
