@@ -1,0 +1,132 @@
+"""Fold programs: plan geometry against analytic answers, and a real oracle fold."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mfjax import metrics, sim
+from mfjax.folding import (FoldTiming, arc_path, check_sequence, fold_sequence_host,
+                           num_grippers, plan_stage, split_task_id)
+from mfjax.folding.plans import _reflect_across_line
+from mfjax.garments import sample_garments
+
+
+def _kp(g):
+    return {k: jnp.int32(v) for k, v in g.keypoints.items()}
+
+
+def test_reflection_is_an_involution_and_fixes_the_line():
+    key = jax.random.PRNGKey(0)
+    p = jax.random.normal(key, (50, 3))
+    a, b = jnp.array([0.1, -0.2, 0.0]), jnp.array([0.4, 0.5, 0.0])
+    twice = _reflect_across_line(_reflect_across_line(p, a, b), a, b)
+    np.testing.assert_allclose(twice, p, atol=1e-5)
+    on_line = a + 0.3 * (b - a)
+    np.testing.assert_allclose(_reflect_across_line(on_line, a, b), on_line, atol=1e-6)
+    # Distances to the line are preserved, the side flips.
+    d = (b - a)[:2] / jnp.linalg.norm((b - a)[:2])
+    n = jnp.array([-d[1], d[0]])
+    s0 = (p[:, :2] - a[:2]) @ n
+    s1 = (_reflect_across_line(p, a, b)[:, :2] - a[:2]) @ n
+    np.testing.assert_allclose(s1, -s0, atol=1e-5)
+
+
+def test_arc_path_endpoints_lift_and_speed():
+    start, end = jnp.array([0.0, -0.3, 0.005]), jnp.array([0.0, 0.3, 0.02])
+    dt, steps, move = 1 / 60, 120, 84
+    path = arc_path(start, end, steps, move, speed=0.5, lift_ratio=0.5, dt=dt)
+    dist = 0.6
+    np.testing.assert_allclose(path[-1], end, atol=1e-6)  # holds at the end
+    np.testing.assert_allclose(path[0], start, atol=0.01)  # eased start: barely moved
+    # Peak lift above the straight line = lift_ratio * horizontal distance (at s = 1/2).
+    lift = path[:, 2] - (start[2] + (end[2] - start[2]) * (path[:, 1] - start[1]) / 0.6)
+    assert abs(float(jnp.max(lift)) - 0.5 * dist) < 0.01
+    # Duration dist / speed = 1.2 s = 72 steps <= move window: done by step 72.
+    assert float(jnp.linalg.norm(path[72] - end)) < 1e-5
+    assert float(jnp.linalg.norm(path[60] - end)) > 1e-3
+
+
+@pytest.fixture(scope="module")
+def tops():
+    return sample_garments(3, "short-sleeve", 3, resolution=600)
+
+
+def test_sleeve_plan_grasps_the_cuff_and_lands_on_the_torso(tops):
+    for g in tops:
+        x = jnp.asarray(g.vertices)
+        for side in ("left", "right"):
+            plan = plan_stage("short-sleeve", side, x, _kp(g))
+            cuff = g.vertices[g.keypoints[f"{side}_cuff"]]
+            np.testing.assert_allclose(plan.grasp_points[0], cuff, atol=1e-6)
+            assert bool(plan.active[0]) and not bool(plan.active[1])
+            t = np.asarray(plan.targets[0])
+            la, ra = g.vertices[g.keypoints["left_armpit"]], g.vertices[g.keypoints["right_armpit"]]
+            assert la[0] < t[0] < ra[0], (side, t, la, ra)
+            hem_y = g.vertices[g.keypoints["left_hem"]][1]
+            top_y = g.vertices[g.keypoints["left_shoulder"]][1]
+            assert hem_y < t[1] < top_y
+            # The cuff crosses to the other side of its armpit-shoulder seam.
+            assert (t[0] - la[0] if side == "left" else ra[0] - t[0]) > 0
+
+
+def test_bottom_up_plan_reflects_the_hem_across_the_middle(tops):
+    g = tops[0]
+    x = jnp.asarray(g.vertices)
+    plan = plan_stage("short-sleeve", "bottom-up", x, _kp(g))
+    hem = g.vertices[[g.keypoints["left_hem"], g.keypoints["right_hem"]]]
+    top_y = 0.5 * (g.vertices[g.keypoints["left_shoulder"]][1] + g.vertices[g.keypoints["right_shoulder"]][1])
+    fold_y = 0.5 * (hem[:, 1].mean() + top_y)
+    np.testing.assert_allclose(plan.grasp_points, hem, atol=1e-6)
+    np.testing.assert_allclose(plan.targets[:, 1], 2 * fold_y - hem[:, 1], atol=1e-5)
+    np.testing.assert_allclose(plan.targets[:, 0], hem[:, 0], atol=1e-6)
+    assert bool(jnp.all(plan.active))
+
+
+def test_pants_leg_plan_mirrors_across_the_crotch():
+    g = sample_garments(5, "pants", 1, resolution=600)[0]
+    x = jnp.asarray(g.vertices)
+    plan = plan_stage("pants", "left", x, _kp(g))
+    cx = g.vertices[g.keypoints["crotch"]][0]
+    src = g.vertices[[g.keypoints["left_cuff_outer"], g.keypoints["left_waist"]]]
+    np.testing.assert_allclose(plan.targets[:, 0], 2 * cx - src[:, 0], atol=1e-5)
+    np.testing.assert_allclose(plan.targets[:, 1], src[:, 1], atol=1e-6)
+
+
+def test_stage_validation():
+    assert num_grippers("short-sleeve", "left") == 1
+    assert num_grippers("short-sleeve", "bottom-up") == 2
+    assert num_grippers("pants", "left") == 2
+    with pytest.raises(ValueError, match="no fold stage"):
+        check_sequence("no-sleeve", ["left"])
+    with pytest.raises(ValueError, match="repeats"):
+        check_sequence("pants", ["left", "left"])
+    with pytest.raises(ValueError, match="unknown garment category"):
+        split_task_id("hat/left")
+    with pytest.raises(ValueError, match="form"):
+        split_task_id("short-sleeve")
+
+
+@pytest.fixture(scope="module")
+def folded_tank():
+    g = sample_garments(11, "no-sleeve", 1, resolution=500)
+    results, final, counts, bits = fold_sequence_host(g, ["bottom-up"])
+    return g[0], results[0], final[0][: counts[0]], int(bits[0])
+
+
+def test_oracle_bottom_up_fold_halves_the_garment(folded_tank):
+    g, res, final, bits = folded_tank
+    assert not bits & sim.NONFINITE, sim.describe_errors(bits)
+    assert np.all(np.isfinite(final))
+    ratio = metrics.area_ratio(g.vertices, final)
+    assert 0.35 < ratio < 0.7, ratio
+    # The moved (lower) half ends on top of the upper half where they overlap.
+    y0 = g.vertices[:, 1]
+    lo, hi = y0 < np.quantile(y0, 0.25), (y0 > np.quantile(y0, 0.5)) & (y0 < np.quantile(y0, 0.75))
+    assert final[lo, 2].mean() > final[hi, 2].mean()
+    # Record shapes: 21 frames, frame 0 = the initial state; grasp paths start at the grasp.
+    assert res.frames.shape[1] == FoldTiming().frames + 1
+    np.testing.assert_allclose(res.frames[0, 0, : g.num_vertices], g.vertices, atol=1e-6)
+    np.testing.assert_allclose(res.grasp_paths[0, :, 0], res.plan.grasp_points[0], atol=1e-6)
+    ids = res.grasp_vertex_ids[0]
+    assert (ids[0] >= 0).sum() >= 1 and (ids[1] >= 0).sum() >= 1
