@@ -383,3 +383,60 @@ def keep_grasp_mask(points: jax.Array, previous: Contacts,
 def _check_grippers(num_grippers: int) -> None:
     if num_grippers not in (1, 2):
         raise ValueError(f"num_grippers must be 1 or 2, got {num_grippers!r}")
+
+
+def benchmark_ensemble(num_samples: int = 160, num_points: int = 2048, repeats: int = 20,
+                       params: Any = None, config: ContactConfig | None = None,
+                       num_grippers: int = 2, seed: int = 0) -> dict[str, Any]:
+    """Latency of `select_contacts` (ensemble + selection) on a synthetic cloud.
+
+    Compiles once (timed apart), then reports the median and minimum of `repeats`
+    blocked calls, and the network part alone (`contact_cvae.ensemble` on prepared
+    inputs). Returns a JSON-able dict with "what": "ensemble" and "ms" (the median of
+    the whole call) for `experiments.bench_models`.
+    """
+    import time
+
+    import numpy as np
+
+    config = ContactConfig() if config is None else config
+    if params is None:
+        params = contact_cvae.init_params(config, jax.random.key(seed), num_points)
+    rng = np.random.default_rng(seed)
+    gx, gy = np.meshgrid(np.linspace(-0.25, 0.25, 64), np.linspace(-0.35, 0.35, 64))
+    flat = np.c_[gx.ravel(), gy.ravel(), np.full(gx.size, 0.002)]
+    pts = flat[rng.choice(len(flat), num_points, replace=False)].astype(np.float32)
+    tgt = pts.copy()
+    lower = pts[:, 1] < -0.2
+    tgt[lower, 1] += 0.3
+    tgt[lower, 2] += 0.1
+    mask = np.ones(num_points, bool)
+    key = jax.random.key(seed)
+
+    def whole(params, p, t, m, k):
+        return select_contacts(params, config, p, t, k, num_grippers, m, num_samples)
+
+    def network(params, inputs, keys):
+        return contact_cvae.ensemble(params, config, inputs, keys)
+
+    def timed(fn, *args):
+        t0 = time.perf_counter()
+        compiled = jax.jit(fn).lower(*args).compile()
+        compile_s = time.perf_counter() - t0
+        jax.block_until_ready(compiled(*args))
+        ts = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            jax.block_until_ready(compiled(*args))
+            ts.append(time.perf_counter() - t0)
+        return compile_s, 1e3 * float(np.median(ts)), 1e3 * float(np.min(ts))
+
+    c_s, ms, ms_min = timed(whole, params, pts, tgt, mask, key)
+    inputs = jax.jit(lambda p, t: contact_cvae.prepare_inputs(p, t, config))(pts, tgt)
+    keys = jax.random.split(key, num_samples)
+    _, net_ms, net_min = timed(network, params, inputs, keys)
+    dev = jax.devices()[0]
+    return {"what": "ensemble", "ms": ms, "ms_min": ms_min, "network_ms": net_ms,
+            "network_ms_min": net_min, "compile_s": c_s, "num_samples": num_samples,
+            "num_points": num_points, "num_params": contact_cvae.num_params(params),
+            "device": dev.device_kind, "platform": dev.platform, "repeats": repeats}

@@ -21,7 +21,8 @@ Training targets (`make_targets`): Euclidean Gaussian heatmaps around the oracle
 positions at the segment's start (Euclidean, not geodesic: the simulator grasps every
 free vertex within a radius, both layers alike, so Euclidean is what a grasp does);
 direction map = the normalised motion of the nearest active gripper over the segment.
-Loss: heat_weight * heatmap MSE + direction_weight * heat-weighted (1 - cos) + beta * KL,
+Loss: heat_weight * heatmap MSE (weighted 1 + heat_pos_weight * target, since the peaks
+cover a few % of the points) + direction_weight * heat-weighted (1 - cos) + beta * KL,
 beta annealed linearly from 0 over `kl_anneal_steps`.
 """
 
@@ -62,6 +63,7 @@ class ContactConfig:
     normal_k: int = 16
     heat_sigma: float = 0.08      # normalised units
     heat_weight: float = 10.0
+    heat_pos_weight: float = 20.0  # MSE weight 1 + this * target: the peaks are sparse
     direction_weight: float = 1.0
     kl_weight: float = 0.01
     kl_anneal_steps: int = 1000
@@ -80,18 +82,18 @@ class ContactConfig:
         if self.heat_sigma <= 0:
             raise ValueError(f"ContactConfig.heat_sigma must be > 0, got {self.heat_sigma}")
 
-    def to_json(self) -> dict[str, Any]:
+    def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["sa_levels"] = [dataclasses.asdict(l) for l in self.sa_levels]
         return d
 
     @classmethod
-    def from_json(cls, d: dict[str, Any]) -> "ContactConfig":
+    def from_dict(cls, d: dict[str, Any]) -> "ContactConfig":
         d = dict(d)
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = set(d) - known
         if unknown:
-            raise ValueError(f"ContactConfig.from_json: unknown fields {sorted(unknown)}")
+            raise ValueError(f"ContactConfig.from_dict: unknown fields {sorted(unknown)}")
         if "sa_levels" in d:
             d["sa_levels"] = tuple(
                 pn2.SALevel(int(l["num_points"]), float(l["radius"]), int(l["num_neighbors"]),
@@ -281,8 +283,12 @@ class ContactCVAE(nn.Module):
         return {"heat_logit": logit, "direction": d, "mu": mu, "logvar": logvar}
 
 
-def init_params(config: ContactConfig, key: jax.Array, num_points: int) -> Any:
-    """Initial parameters for clouds of `num_points` points."""
+def init_params(config: ContactConfig, key: jax.Array, num_points: int = 2048) -> Any:
+    """Initial parameters (their shapes do not depend on `num_points`, which must only be
+    at least the first SA level's point count)."""
+    if num_points < config.sa_levels[0].num_points:
+        raise ValueError(f"init_params: num_points {num_points} < the first SA level's "
+                         f"{config.sa_levels[0].num_points} centres")
     model = ContactCVAE(config)
     k1, k2 = jax.random.split(key)
     pts = jax.random.uniform(k1, (num_points, 3), minval=-0.3, maxval=0.3)
@@ -380,17 +386,24 @@ def make_targets(points: jax.Array, grasp_points: jax.Array, grasp_motion: jax.A
 
 
 def loss_fn(params: Any, config: ContactConfig, inputs: ContactInputs, heat: jax.Array,
-            direction: jax.Array, key: jax.Array, step: jax.Array
+            direction: jax.Array, key: jax.Array, step: jax.Array,
+            direction_weight: jax.Array | None = None
             ) -> tuple[jax.Array, dict[str, jax.Array]]:
     """The training loss of one segment (vmap + mean over a batch).
+
+    Args:
+      heat, direction: targets [N], [N, 3] (`make_targets`).
+      direction_weight: [N] weights of the direction term (default `heat`; pass a
+        heatmap of only the grippers that move, whose direction is defined).
 
     Returns:
       (scalar loss, dict of the terms: heat_mse, dir_loss, kl, beta).
     """
     out = ContactCVAE(config).apply({"params": params}, inputs, heat, direction, key)
     pred = jax.nn.sigmoid(out["heat_logit"])
-    heat_mse = jnp.mean((pred - heat) ** 2)
-    w = heat / jnp.maximum(jnp.sum(heat), 1e-6)
+    heat_mse = jnp.mean((1.0 + config.heat_pos_weight * heat) * (pred - heat) ** 2)
+    dw = heat if direction_weight is None else direction_weight
+    w = dw / jnp.maximum(jnp.sum(dw), 1e-6)
     cos = jnp.sum(out["direction"] * direction, axis=-1)
     dir_loss = jnp.sum(w * (1.0 - cos))
     mu, logvar = out["mu"], out["logvar"]
@@ -419,3 +432,26 @@ def segment_from_record(trajectory: jax.Array, grasp_paths: jax.Array, grasp_act
         "grasp_motion": grasp_paths[:, end] - grasp_paths[:, start],
         "active": grasp_active,
     }
+
+
+def num_params(params: Any) -> int:
+    return int(sum(np.size(x) for x in jax.tree_util.tree_leaves(params)))
+
+
+def save_contact(path, params: Any, config: ContactConfig, dtype: str = "float32",
+                 metadata: dict[str, Any] | None = None):
+    """Writes path.safetensors + path.json (`mfjax.models.checkpoint.save_params`)."""
+    from mfjax.models import checkpoint as model_ckpt
+    return model_ckpt.save_params(path, params, config, dtype=dtype, metadata=metadata)
+
+
+def load_contact(path) -> tuple[Any, ContactConfig]:
+    """(params, ContactConfig) of a saved contact model; ValueError on a file that is
+    missing, holds another model, or does not match its config."""
+    from mfjax.models import checkpoint as model_ckpt
+    info = model_ckpt.read_config(path)
+    if info.get("config_class") != "ContactConfig":
+        raise ValueError(f"{path}: holds a {info.get('config_class')!r}, not a ContactConfig")
+    config = ContactConfig.from_dict(info["config"])
+    n = config.sa_levels[0].num_points
+    return model_ckpt.load_params(path, lambda k: init_params(config, k, n)), config

@@ -1,0 +1,136 @@
+"""Train / evaluate the contact-synthesis CVAE.
+
+  python -m experiments.train_contact --data DIR --workdir DIR [--steps N] [--batch-size B]
+  python -m experiments.train_contact --data DIR --workdir DIR --eval-only
+  python -m experiments.train_contact --synthetic 400 --workdir DIR   # no dataset needed
+
+Runs data-parallel over every local device (batch sharded, parameters replicated);
+restarts from the latest checkpoint in --workdir with the same data order. Writes
+WORKDIR/config.json, checkpoints/, metrics.jsonl, contact.safetensors + contact.json and
+(after training, unless --no-eval) eval.json: the held-out hit rate (a chosen contact
+within 3 cm of the oracle grasp point) and direction agreement (cosine >= 0.9), for the
+model and for the "w/o MF" ablation.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from mfjax.models.pointnet2 import SALevel
+
+PRESETS = {
+    # ~0.38M parameters (1.5 MB float32): the shipped model.
+    "base": {},
+    # For tests and CPU smoke runs (N = 256..512).
+    "tiny": "tiny",
+    # Wider SA levels, MetaFold's trajectory-model sizes for the first level.
+    "large": {"sa_levels": (SALevel(512, 0.2, 32, (64, 64, 128)),
+                            SALevel(128, 0.4, 32, (128, 128, 256))),
+              "global_mlp": (256, 512), "fp_mlps": ((256, 256), (256, 128), (128, 128))},
+}
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--data", help="dataset root (mfjax.dataset format)")
+    p.add_argument("--synthetic", type=int, default=0,
+                   help="train on this many SYNTHETIC records (mfjax.dataset.synthetic) "
+                        "instead of --data; a fifth as many, other seed, are the test set")
+    p.add_argument("--num-points", type=int, default=2048, help="points per synthetic cloud")
+    p.add_argument("--workdir", required=True, help="run directory")
+    p.add_argument("--steps", type=int, default=3000)
+    p.add_argument("--batch-size", type=int, default=32, help="global batch size")
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--warmup-steps", type=int, default=100)
+    p.add_argument("--decay", default="cosine", choices=["cosine", "step", "constant"])
+    p.add_argument("--weight-decay", type=float, default=0.01)
+    p.add_argument("--clip-norm", type=float, default=5.0)
+    p.add_argument("--horizon", type=int, default=10, help="frames from P to P'")
+    p.add_argument("--rotation-deg", type=float, default=30.0)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--save-every", type=int, default=500)
+    p.add_argument("--log-every", type=int, default=50)
+    p.add_argument("--model", default="base", choices=sorted(PRESETS))
+    p.add_argument("--model-override", default="{}",
+                   help='JSON dict of ContactConfig fields, e.g. \'{"heat_sigma": 0.1}\'')
+    p.add_argument("--eval-only", action="store_true")
+    p.add_argument("--no-eval", action="store_true")
+    p.add_argument("--eval-split", default="test")
+    p.add_argument("--eval-samples", type=int, default=160)
+    p.add_argument("--eval-max-records", type=int)
+    p.add_argument("--nms-min-neighbors", type=int,
+                   help="default: 10 (MetaFold) scaled by num_points / 2048")
+    p.add_argument("--no-progress", action="store_true")
+    return p.parse_args(argv)
+
+
+def model_config(args):
+    from mfjax.models import contact_cvae as cc
+    preset = PRESETS[args.model]
+    if preset == "tiny":
+        cfg = cc.tiny_config(args.num_points)
+    else:
+        cfg = cc.ContactConfig(**preset)
+    over = json.loads(args.model_override)
+    if over:
+        d = cfg.to_dict()
+        d.update(over)
+        cfg = cc.ContactConfig.from_dict(d)
+    return cfg
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    if not args.data and not args.synthetic:
+        print("one of --data or --synthetic is required", file=sys.stderr)
+        return 2
+    from mfjax.control.contact import SelectionConfig
+    from mfjax.models import contact_cvae as cc
+    from mfjax.training import contact as tr
+    workdir = Path(args.workdir)
+    train_recs = test_recs = None
+    num_points = args.num_points
+    if args.synthetic:
+        from mfjax.dataset import synthetic_records
+        train_recs = tr.records_from_list(
+            synthetic_records(args.synthetic, seed=args.seed, num_points=num_points))
+        test_recs = tr.records_from_list(
+            synthetic_records(max(24, args.synthetic // 5), seed=args.seed + 1000,
+                              num_points=num_points))
+    if args.eval_only:
+        params, mc = cc.load_contact(workdir / "contact")
+    else:
+        mc = model_config(args)
+        tc = tr.ContactTrainConfig(
+            steps=args.steps, batch_size=args.batch_size, lr=args.lr,
+            warmup_steps=args.warmup_steps, decay=args.decay, weight_decay=args.weight_decay,
+            clip_norm=args.clip_norm, seed=args.seed, save_every=args.save_every,
+            log_every=args.log_every, horizon=args.horizon, rotation_deg=args.rotation_deg)
+        state = tr.train(args.data, workdir, mc, tc, records=train_recs,
+                         progress=not args.no_progress)
+        params = state.params
+    if args.no_eval:
+        return 0
+    if test_recs is None:
+        test_recs = tr._load_records(args.data, args.eval_split)
+    num_points = test_recs["traj"].shape[2]
+    nmin = args.nms_min_neighbors
+    if nmin is None:
+        nmin = max(1, round(10 * num_points / 2048))
+    sel = SelectionConfig(nms_min_neighbors=nmin)
+    res = {}
+    for name, abl in (("model", False), ("without_mf", True)):
+        res[name] = tr.evaluate(params, mc, records=test_recs, split=args.eval_split,
+                                num_samples=args.eval_samples, selection=sel,
+                                max_records=args.eval_max_records, ablation=abl)
+    res["selection"] = {"nms_min_neighbors": nmin}
+    (workdir / "eval.json").write_text(json.dumps(res, indent=2))
+    print(json.dumps({k: res[k]["overall"] for k in ("model", "without_mf")}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
