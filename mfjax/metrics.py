@@ -49,27 +49,39 @@ from scipy.spatial import ConvexHull, Delaunay, QhullError, cKDTree
 from mfjax.garments.garment import CATEGORIES
 
 # Success = rectangularity >= min_rectangularity AND area_ratio <= max_area_ratio, per
-# category. Why these numbers:
-# * Area ratio. A fold in half leaves ~0.5 of the area (the metric's edge allowance adds
-#   ~0.5-1 %). no-sleeve has one stage (bottom-up), so an exact fold gives
-#   ~0.5; 0.55 accepts a fold whose line is ~5 % off the middle and rejects an unfolded or
-#   half-done fold (> 0.6). short/long-sleeve: the sleeve stages fold each sleeve with a
-#   side strip of the body onto the body, then bottom-up halves it: ~0.3-0.45 for the
-#   heuristic oracle (MetaFold Table I: 0.33 / 0.24). Bottom-up alone leaves the sleeves
-#   out (~0.6); sleeves alone leave ~0.65-0.75; both fail 0.45. pants: left onto right
-#   (~0.5) then bottom-up (~0.25; Table I: 0.26); 0.45 rejects a missing second fold.
-# * Rectangularity. A neat fold is a near-rectangle (Table I: 0.83-0.87 on average).
-#   0.70 rejects crumpled, slipped or diagonal folds (a triangle is 0.5, an L of three
-#   squares 0.75 is borderline) while tolerating the rounded edges of real cloth. Flat
-#   garments (synthetic T shapes, mfjax.dataset.synthetic) score ~0.67-0.73 short-sleeve,
-#   ~0.46 long-sleeve and ~1.0 pants or no-sleeve (a crotch gap narrower than ~5 point
-#   spacings is bridged), so rectangularity alone does not say "folded": the area ratio
-#   does, and rectangularity says "neatly".
+# category. Why these numbers -- measured with ideal geometric folds (exact reflections
+# across the fold lines) of 25 procedural garments per category (mfjax.garments,
+# seed 1, 2048 points; ranges min-max):
+#
+#   category      flat rect   ideal fold: rect / area ratio   incomplete fold: area ratio
+#   no-sleeve     0.66-0.86   0.81-0.99 / 0.56-0.64 (1)       0.67-0.74 (line at 1/4)
+#   short-sleeve  0.59-0.80   0.75-0.97 / 0.21-0.28 (2)       0.56-0.63 (bottom-up only)
+#   long-sleeve   0.48-0.71   0.60-0.73 / 0.23-0.31 (2)       0.59-0.69 (bottom-up only)
+#   pants         0.68-0.95   0.82-0.98 / 0.25-0.32 (3)       0.45-0.49 (left leg only)
+#
+#   (1) bottom-up about the middle of the vertical extent: more than 0.5, because the wider
+#       lower half covers the upper half with its neck and armhole cut-outs.
+#   (2) sides folded in about lines a quarter of the body width inside the armpits (the
+#       sleeves with them), then bottom-up. Long sleeves reflected straight across stick
+#       out past the far side (rect 0.60-0.73): a neat oracle must tuck them (fold the
+#       sleeve down along the body, or fold the side in further) to pass 0.70.
+#   (3) left leg onto right about x = 0, then bottom-up.
+#
+# * Area ratio: each threshold sits between the ideal fold and the most likely incomplete
+#   one (no-sleeve 0.66: the margin is thin on both sides, 0.02-0.01; sleeves 0.45: the
+#   ideal is <= 0.31, bottom-up alone >= 0.56; pants 0.40: ideal <= 0.32, one fold
+#   >= 0.45). An unfolded garment is 1.0. MetaFold's Table I reports 0.45 / 0.33 / 0.24 /
+#   0.26 for its method on its garments.
+# * Rectangularity 0.70 for all: a neat fold is a near-rectangle (ideal folds 0.75-0.99
+#   except untucked long sleeves; Table I: 0.83-0.87 on average); 0.70 rejects crumpled,
+#   slipped or diagonal folds (a triangle is 0.5, an L of three squares 0.75 is borderline).
+#   Flat garments score 0.48-0.95, so rectangularity alone does not say "folded": the area
+#   ratio does, and rectangularity says "neatly".
 SUCCESS_THRESHOLDS: dict[str, dict[str, float]] = {
-    "no-sleeve": {"min_rectangularity": 0.70, "max_area_ratio": 0.55},
+    "no-sleeve": {"min_rectangularity": 0.70, "max_area_ratio": 0.66},
     "short-sleeve": {"min_rectangularity": 0.70, "max_area_ratio": 0.45},
     "long-sleeve": {"min_rectangularity": 0.70, "max_area_ratio": 0.45},
-    "pants": {"min_rectangularity": 0.70, "max_area_ratio": 0.45},
+    "pants": {"min_rectangularity": 0.70, "max_area_ratio": 0.40},
 }
 assert set(SUCCESS_THRESHOLDS) == set(CATEGORIES)
 

@@ -247,3 +247,41 @@ def test_bad_input_is_rejected(bad, message):
         M.covered_area(bad)
     with pytest.raises(ValueError, match=message):
         M.area_ratio(mesh_points("square", 2048), bad)
+
+
+def _reflect(p, axis, line, side, gap=0.006):
+    q = p.copy()
+    m = side * (q[:, axis] - line) > 0
+    q[m, axis] = 2 * line - q[m, axis]
+    q[m, 2] += gap
+    return q
+
+
+def test_thresholds_separate_ideal_and_incomplete_folds_of_procedural_garments():
+    # Exact geometric folds of real procedural garments (see the table at
+    # SUCCESS_THRESHOLDS): the ideal fold passes, the flat garment and an incomplete fold
+    # fail.
+    from mfjax.garments import sample_garments
+
+    rng = np.random.default_rng(0)
+    for cat in ("no-sleeve", "short-sleeve", "pants"):
+        for g in sample_garments(7, cat, 2):
+            v = g.vertices.astype(np.float64)
+            kp = g.keypoints
+            p = v[rng.choice(len(v), 2048, replace=len(v) < 2048)]
+            ymid = (v[:, 1].min() + v[:, 1].max()) / 2
+            if cat == "short-sleeve":
+                xl, xr = v[kp["left_armpit"], 0], v[kp["right_armpit"], 0]
+                w = xr - xl
+                ymid = (v[kp["hem_middle"], 1] + v[kp["neck"], 1]) / 2
+                incomplete = _reflect(p, 1, ymid, -1)
+                ideal = _reflect(_reflect(_reflect(p, 0, xl + w / 4, -1), 0, xr - w / 4, +1), 1, ymid, -1)
+            elif cat == "pants":
+                incomplete = _reflect(p, 0, 0.0, -1)
+                ideal = _reflect(incomplete, 1, ymid, -1)
+            else:
+                ideal = _reflect(p, 1, ymid, -1)
+                incomplete = _reflect(p, 1, v[:, 1].min() + (v[:, 1].max() - v[:, 1].min()) / 4, -1)
+            assert M.success(cat, p, ideal), (cat, g.name, M.fold_metrics(cat, p, ideal))
+            assert not M.success(cat, p, incomplete), (cat, g.name, M.fold_metrics(cat, p, incomplete))
+            assert not M.success(cat, p, p)
