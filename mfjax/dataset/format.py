@@ -65,6 +65,7 @@ ARRAY_FIELDS: dict[str, tuple[str, tuple[str | int, ...]]] = {
 STRING_FIELDS = ("category", "task_id", "text", "split")
 # Fields the caller supplies (split is assigned by the writer from the garment id).
 INPUT_STRING_FIELDS = ("category", "task_id", "text")
+SHARD_FILES = tuple(f"{k}.npy" for k in ARRAY_FIELDS) + ("strings.json",)  # listed in shard.json
 FLOAT_FIELDS = tuple(k for k, (d, _) in ARRAY_FIELDS.items() if d.startswith("float"))
 
 

@@ -36,6 +36,8 @@ def _validate_shard(root: str, info: dict[str, Any], dims: dict[str, int],
         problems.append(f"{where}: dims {meta.get('dims')} != manifest dims {dims}")
     n = int(info.get("num_records", -1))
     files = info.get("files", {})
+    if set(files) != set(fmt.SHARD_FILES):
+        problems.append(f"{where}: lists files {sorted(files)}, expected {sorted(fmt.SHARD_FILES)}")
     corrupt = set()
     for name, finfo in sorted(files.items()):
         p = os.path.join(d, name)

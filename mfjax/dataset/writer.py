@@ -98,6 +98,8 @@ class ShardWriter:
         if meta.get("index") != int(index):
             return False
         d = self.shard_dir(index)
+        if set(meta.get("files", {})) != set(fmt.SHARD_FILES):
+            return False
         for name, info in meta.get("files", {}).items():
             p = os.path.join(d, name)
             try:
