@@ -1,0 +1,145 @@
+"""Benchmark of the XPBD cloth simulator (and, with --vs-mujoco, MuJoCo C flexcomp).
+
+  python -m experiments.bench_sim [--batch B ...] [--vs-mujoco] [--quick] [--garments]
+
+Prints one JSON object per line: device kind, batch, vertices per garment, substeps,
+iterations, self-collision on/off, compile seconds (apart from the run), simulated
+seconds per wall-clock second per garment, vertex-substeps/s for the batch. The workload
+is a two-layer garment dropped from 5 cm onto the table (contacts, layers, friction).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mfjax import sim
+
+
+def _meshes(n_garments: int, use_garments: bool, side: int):
+  if use_garments:
+    from mfjax.garments import sample_garments
+    gs = sample_garments(0, "short-sleeve", n_garments, resolution=2000)
+    return [(g.vertices, g.faces) for g in gs]
+  v, f, _ = sim.two_layer_cloth(side, side, 0.02)
+  return [(v, f)] * n_garments
+
+
+def bench_ours(batch: int, steps: int, self_collision: bool, use_garments: bool, side: int,
+               params: sim.SimParams, distinct: int = 16):
+  base = _meshes(min(batch, distinct), use_garments, side)
+  model, mask = sim.build_batch(base, params)
+  reps = -(-batch // len(base))
+  model = jax.tree.map(lambda a: jnp.concatenate([a] * reps)[:batch], model)
+  lift = np.array([0, 0, 0.05], np.float32)
+  x0 = model.rest_positions + lift
+  ctrl = sim.Control(jnp.zeros((steps, 2, 3)), jnp.zeros((steps, 2), bool))
+  init = jax.jit(jax.vmap(lambda m, x: sim.init(m, x, separate_iterations=20 if self_collision else 0)))
+  state = init(model, x0)
+  run = jax.jit(jax.vmap(lambda m, s, c: sim.rollout(m, s, c, record_every=steps,
+                                                     self_collision=self_collision),
+                         in_axes=(0, 0, None)))
+  t0 = time.perf_counter()
+  compiled = run.lower(model, state, ctrl).compile()
+  compile_s = time.perf_counter() - t0
+  out = compiled(model, state, ctrl)
+  jax.block_until_ready(out)
+  t0 = time.perf_counter()
+  out = compiled(model, state, ctrl)
+  jax.block_until_ready(out)
+  wall = time.perf_counter() - t0
+  s, _ = out
+  v = int(np.max(np.asarray(model.num_vertices)))
+  sim_s = steps * float(params.dt)
+  bits = np.bitwise_or.reduce(np.asarray(s.error_bits))
+  return dict(
+      sim="mfjax-xpbd", device=jax.devices()[0].device_kind, batch=batch, vertices=v,
+      substeps=params.substeps, iterations=params.iterations, self_collision=self_collision,
+      compile_s=round(compile_s, 2), wall_s=round(wall, 3), steps=steps,
+      sim_s_per_wall_s_per_garment=round(sim_s / wall, 4),
+      vertex_substeps_per_s=float(f"{batch * v * steps * params.substeps / wall:.4g}"),
+      error_bits=sim.describe_errors(int(bits)))
+
+
+def bench_mujoco(num_vertices: int, selfcollide: bool, seconds: float):
+  try:
+    import mujoco
+  except ImportError:
+    return None
+  n = int(round(np.sqrt(num_vertices)))
+  xml = f"""<mujoco><option timestep="0.002"/>
+  <worldbody><geom type="plane" size="2 2 0.1"/>
+  <flexcomp name="cloth" type="grid" count="{n} {n} 1" spacing="0.02 0.02 0.02" pos="0 0 0.05"
+            radius="0.004" dim="2" mass="0.3">
+    <contact selfcollide="{'auto' if selfcollide else 'none'}" condim="3" solref="0.01 1"
+             solimp=".95 .99 .0001"/>
+    <elasticity young="5e3" poisson="0.2" thickness="0.002" damping="0.001"/>
+    <edge equality="false"/>
+  </flexcomp></worldbody></mujoco>"""
+  m = mujoco.MjModel.from_xml_string(xml)
+  d = mujoco.MjData(m)
+  for _ in range(5):
+    mujoco.mj_step(m, d)
+  k = 0
+  t0 = time.perf_counter()
+  while time.perf_counter() - t0 < seconds:
+    mujoco.mj_step(m, d)
+    k += 1
+  wall = time.perf_counter() - t0
+  z = d.flexvert_xpos[:, 2]
+  return dict(sim="mujoco-flexcomp", device="cpu", batch=1, vertices=int(m.nflexvert),
+              timestep=m.opt.timestep, self_collision=selfcollide, steps=k,
+              sim_s_per_wall_s_per_garment=round(k * m.opt.timestep / wall, 4),
+              vertex_steps_per_s=float(f"{k * m.nflexvert / wall:.4g}"),
+              stable=bool(np.all(np.isfinite(z)) and z.min() > -0.02 and z.max() < 0.2))
+
+
+def main(argv=None):
+  ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+  ap.add_argument("--batch", type=int, nargs="*", default=None)
+  ap.add_argument("--steps", type=int, default=None, help="frames per timed rollout")
+  ap.add_argument("--vs-mujoco", action="store_true")
+  ap.add_argument("--quick", action="store_true")
+  ap.add_argument("--garments", action="store_true",
+                  help="procedural T-shirts instead of the two-layer grid cloth")
+  ap.add_argument("--side", type=int, default=32, help="grid cloth side (2 side^2 - 2 side verts)")
+  args = ap.parse_args(argv)
+  gpu = jax.devices()[0].platform != "cpu"
+  batches = args.batch or ([1024, 4096] if gpu else [16])
+  steps = args.steps or (30 if args.quick else 60)
+  params = sim.SimParams()
+  ours = {}
+  for b in batches:
+    for sc in (False, True):
+      r = bench_ours(b, steps, sc, args.garments, args.side, params)
+      ours[(b, sc)] = r
+      print(json.dumps(r), flush=True)
+  if args.vs_mujoco:
+    v = next(iter(ours.values()))["vertices"]
+    mj = {}
+    for sc in (False, True):
+      r = bench_mujoco(v, sc, 5.0 if args.quick else 15.0)
+      if r is None:
+        print(json.dumps({"vs_mujoco": None, "note": "mujoco not installed; skipped"}))
+        return
+      mj[sc] = r
+      print(json.dumps(r), flush=True)
+    b = 16 if (16, True) in ours else batches[0]
+    print(json.dumps({
+        "vs_mujoco": round(ours[(b, True)]["sim_s_per_wall_s_per_garment"]
+                           / mj[True]["sim_s_per_wall_s_per_garment"], 3),
+        "batch": b, "self_collision": True,
+        "ours_sim_s_per_wall_s_per_garment": ours[(b, True)]["sim_s_per_wall_s_per_garment"],
+        "mujoco_sim_s_per_wall_s": mj[True]["sim_s_per_wall_s_per_garment"],
+        "vs_mujoco_no_selfcollision": round(
+            ours[(b, False)]["sim_s_per_wall_s_per_garment"]
+            / mj[False]["sim_s_per_wall_s_per_garment"], 3)}), flush=True)
+
+
+if __name__ == "__main__":
+  main()

@@ -1,0 +1,217 @@
+"""Tests of the XPBD cloth simulator against analytic results and brute-force NumPy."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mfjax import sim
+from mfjax.sim import collision
+
+G = 9.81
+
+
+def _controls(pos, on):
+  return sim.Control(jnp.asarray(pos, jnp.float32), jnp.asarray(on, bool))
+
+
+def _idle(t, g=2):
+  return _controls(np.zeros((t, g, 3)), np.zeros((t, g), bool))
+
+
+@pytest.fixture(scope="module")
+def grid_model():
+  v, f = sim.grid_cloth(4, 4, 0.02, z=0.5)
+  return sim.build_model(v, f, sim.SimParams(damping=0.0))
+
+
+def test_free_fall_matches_analytic(grid_model):
+  m = grid_model
+  steps = 12
+  s, frames = jax.jit(sim.rollout, static_argnames=("self_collision",))(
+      m, sim.init(m), _idle(steps), self_collision=False)
+  h = float(m.params.dt) / m.params.substeps
+  n = np.arange(1, steps + 1) * m.params.substeps
+  # Symplectic Euler: z_n = z0 - g h^2 n (n + 1) / 2, which tends to z0 - g t^2 / 2.
+  # Velocities are position differences, so float32 rounding (~3e-8 m at z ~ 0.5) adds
+  # up to a few 1e-4 m over 300 substeps.
+  expect = 0.5 - G * h * h * n * (n + 1) / 2
+  got = np.asarray(frames[:, :, 2])
+  np.testing.assert_allclose(got, np.broadcast_to(expect[:, None], got.shape), atol=3e-4)
+  assert np.ptp(got, axis=1).max() < 1e-6                     # rigid translation
+  t = n * h
+  np.testing.assert_allclose(got.mean(1), 0.5 - 0.5 * G * t * t, atol=G * h * t.max())
+  assert int(s.error_bits) == 0
+
+
+def test_table_coulomb_stopping_distance():
+  v, f = sim.grid_cloth(3, 3, 0.02, z=0.0)
+  mu = 0.4
+  p = sim.SimParams(damping=0.0, friction_static=mu, friction_kinetic=mu)
+  m = sim.build_model(v, f, p)
+  v0 = 1.0
+  s = sim.init(m, velocities=np.tile([v0, 0.0, 0.0], (9, 1)))
+  s, frames = jax.jit(sim.rollout, static_argnames=("self_collision",))(
+      m, s, _idle(30), self_collision=False)
+  dist = float(np.mean(np.asarray(s.positions[:, 0]) - v[:, 0]))
+  expect = v0 * v0 / (2 * mu * G)
+  assert abs(dist - expect) < 0.03 * expect, (dist, expect)
+  assert float(jnp.abs(s.velocities).max()) < 1e-3          # stopped and stays (static)
+  assert float(s.positions[:, 2].min()) >= 0.0
+
+
+def test_two_layer_drop_stays_two_layers():
+  nx = ny = 10
+  v, f, layer = sim.two_layer_cloth(nx, ny, 0.02, gap=0.004)
+  m = sim.build_model(v, f)
+  s = sim.init(m, v + np.array([0, 0, 0.05], np.float32), separate_iterations=30)
+  s, _ = jax.jit(sim.rollout)(m, s, _idle(40))
+  x = np.asarray(s.positions)
+  top = np.nonzero(layer == 1)[0]
+  # bottom twin of top vertex k: the same (x, y) in the other layer.
+  bottom = np.nonzero(layer == 0)[0]
+  twin = bottom[np.argmin(np.linalg.norm(v[top][:, None, :2] - v[bottom][None, :, :2], axis=-1), 1)]
+  # Pairs within two edge rings of a seam are excluded from collision (the seam keeps them).
+  col = top % nx
+  inner = (col >= 3) & (col <= nx - 4)
+  assert inner.sum() >= 30
+  assert np.all(x[top[inner], 2] > x[twin[inner], 2] + 0.5 * float(m.params.collision_distance))
+  assert np.all(x[top, 2] >= x[twin, 2])
+  assert x[:, 2].min() >= 0.0 and x[:, 2].max() < 0.03
+  assert float(jnp.linalg.norm(s.velocities, axis=1).max()) < 0.05   # settled in 0.67 s
+  assert not sim.check_overflow(s)
+
+
+def _brute_pairs(x, cutoff, exclude):
+  d = np.linalg.norm(x[:, None] - x[None], axis=-1)
+  ok = (d < cutoff) & ~np.eye(len(x), dtype=bool)
+  for i, row in enumerate(exclude):
+    ok[i, row[row >= 0]] = False
+  return {(i, j) for i, j in zip(*np.nonzero(ok))}
+
+
+def test_hash_pairs_equal_brute_force():
+  rng = np.random.default_rng(0)
+  v, f, _ = sim.two_layer_cloth(8, 8, 0.02, gap=0.006)
+  m = sim.build_model(v, f, cell_capacity=32, neighbour_capacity=48)
+  x = v + rng.normal(0, 0.006, v.shape).astype(np.float32)   # crumpled
+  cutoff = 0.018
+  nbr, mask, cov, nov, mc, mn = jax.jit(collision.build_neighbours, static_argnums=(4, 5, 6))(
+      jnp.asarray(x), m.vertex_mask, m.exclude_nbr, cutoff, m.cell_capacity,
+      m.neighbour_capacity, m.hash_size)
+  assert not bool(cov) and not bool(nov)
+  got = {(i, int(j)) for i in range(len(x)) for j, ok in zip(np.asarray(nbr[i]), np.asarray(mask[i])) if ok}
+  want = _brute_pairs(x, cutoff, np.asarray(m.exclude_nbr))
+  assert len(want) > 50
+  assert got == want
+
+
+def test_tiny_capacity_sets_overflow_bits():
+  v, f, _ = sim.two_layer_cloth(8, 8, 0.02, gap=0.004)
+  small = sim.build_model(v, f, cell_capacity=1, neighbour_capacity=1)
+  s, _ = jax.jit(sim.rollout)(small, sim.init(small), _idle(1))
+  assert int(s.error_bits) & sim.CELL_OVERFLOW
+  assert sim.check_overflow(s)
+  roomy = sim.build_model(v, f, cell_capacity=64, neighbour_capacity=2)
+  *_, cov, nov, mc, mn = collision.build_neighbours(
+      roomy.rest_positions, roomy.vertex_mask, roomy.exclude_nbr, 0.03, 64, 2, roomy.hash_size)
+  assert not bool(cov) and bool(nov) and int(mn) > 2
+  # The host driver reallocates and redoes the chunk until no overflow remains.
+  s2, frames, grown = sim.rollout_with_retry(small, sim.init(small), _idle(4), chunk_steps=2)
+  assert not sim.check_overflow(s2) and frames.shape == (4, v.shape[0], 3)
+  assert grown.cell_capacity > 1 and grown.neighbour_capacity > 1
+
+
+def test_batch_equivalence_and_no_recompile():
+  meshes = [sim.grid_cloth(5, 4, 0.02, z=0.03), sim.grid_cloth(7, 6, 0.02, z=0.03)]
+  model, mask = sim.build_batch(meshes)
+  assert mask.shape == (2, 42) and mask[0].sum() == 20
+  t = 12
+  pos = np.zeros((t, 2, 3), np.float32)
+  pos[:, 0] = meshes[0][0][0] + np.linspace(0, 0.05, t)[:, None] * np.array([0, 0, 1])
+  on = np.zeros((t, 2), bool)
+  on[:, 0] = True
+  ctrl = _controls(pos, on)
+  run = jax.jit(jax.vmap(sim.rollout, in_axes=(0, 0, None)))
+  sb, fb = run(model, jax.vmap(sim.init)(model), ctrl)
+  caps = dict(cell_capacity=model.cell_capacity, neighbour_capacity=model.neighbour_capacity)
+  alone = sim.build_model(*meshes[0], **caps)
+  sa, fa = jax.jit(sim.rollout)(alone, sim.init(alone), ctrl)
+  np.testing.assert_allclose(np.asarray(fb[0, :, :20]), np.asarray(fa), atol=2e-6)
+  assert int(sb.error_bits[0]) == int(sa.error_bits)
+  # The padded vertices never move.
+  np.testing.assert_array_equal(np.asarray(fb[0, -1, 20:]), np.asarray(model.rest_positions[0, 20:]))
+  run(model, jax.vmap(sim.init)(model), ctrl)
+  assert run._cache_size() == 1
+
+
+def test_random_garments_random_grasps_stay_sane():
+  rng = np.random.default_rng(1)
+  meshes = []
+  for _ in range(100):
+    nx, ny = rng.integers(4, 8, size=2)
+    v, f, _ = sim.two_layer_cloth(int(nx), int(ny), float(rng.uniform(0.015, 0.025)))
+    meshes.append((v, f))
+  model, mask = sim.build_batch(meshes)
+  t = 30
+  ctrl_pos = np.zeros((100, t, 2, 3), np.float32)
+  ctrl_on = np.zeros((100, t, 2), bool)
+  for b, (v, f) in enumerate(meshes):
+    for g in range(2):
+      k = rng.integers(len(v))
+      target = v[k] + rng.uniform([-0.1, -0.1, 0.0], [0.1, 0.1, 0.15])
+      a = np.clip(np.linspace(-0.2, 1.2, t), 0, 1)[:, None]
+      ctrl_pos[b, :, g] = (1 - a) * v[k] + a * target
+      ctrl_on[b, : int(rng.integers(10, t)), g] = rng.random() < 0.8
+  ctrl = sim.Control(jnp.asarray(ctrl_pos.swapaxes(0, 1)), jnp.asarray(ctrl_on.swapaxes(0, 1)))
+  run = jax.jit(jax.vmap(sim.rollout, in_axes=(0, 0, 1)))
+  s, frames = run(model, jax.vmap(sim.init)(model), ctrl)
+  x = np.asarray(s.positions)
+  assert np.all(np.isfinite(x))
+  bits = np.asarray(s.error_bits)
+  speed = np.linalg.norm(np.asarray(s.velocities), axis=-1)
+  ok = (bits & sim.NONFINITE) == 0
+  # No energy blow-up: speeds bounded and nothing thrown away from where it was.
+  assert np.all(speed[ok] < 3.0)
+  assert np.all(x[..., 2] >= -1e-6)
+  assert np.abs(x[..., :2]).max() < 0.5 and x[..., 2].max() < 0.5
+  # The error bits report what they claim: an unstable garment is flagged.
+  fast = (speed * mask).max(axis=1) > float(model.params.max_speed[0])
+  assert np.all(bits[fast] & sim.NONFINITE)
+
+
+def test_grad_through_short_rollout_is_finite_and_nonzero():
+  v, f = sim.grid_cloth(4, 4, 0.02, z=0.0)
+  m = sim.build_model(v, f)
+  s0 = sim.init(m)
+  t = 4
+  on = jnp.zeros((t, 2), bool).at[:, 0].set(True)
+
+  def loss(path):
+    ctrl = sim.Control(path, on)
+    s, _ = sim.rollout(m, s0, ctrl)
+    return jnp.sum(s.positions[:, 2]) + jnp.sum(s.positions[:, 0] ** 2)
+
+  path = jnp.tile(jnp.asarray(np.array([v[0], v[-1]]))[None], (t, 1, 1))
+  path = path.at[:, 0, 2].add(jnp.linspace(0.01, 0.04, t)).at[:, 0, 0].add(0.01)
+  grad = jax.jit(jax.grad(loss))(path)
+  assert np.all(np.isfinite(np.asarray(grad)))
+  assert float(jnp.abs(grad[:, 0]).max()) > 1e-3
+  np.testing.assert_array_equal(np.asarray(grad[:, 1]), 0.0)   # gripper 1 holds nothing
+
+
+def test_bad_input_errors():
+  v, f = sim.grid_cloth(3, 3, 0.02)
+  with pytest.raises(ValueError, match="vertices"):
+    sim.build_model(v[:, :2], f)
+  with pytest.raises(ValueError, match="face indices"):
+    sim.build_model(v, f + 100)
+  bad = v.copy()
+  bad[0, 0] = np.nan
+  with pytest.raises(ValueError, match="NaN"):
+    sim.build_model(bad, f)
+  with pytest.raises(ValueError, match="divisible"):
+    sim.build_model(v, f, sim.SimParams(substeps=10, collision_every=3))
+  m = sim.build_model(v, f)
+  with pytest.raises(ValueError, match="positions"):
+    sim.init(m, np.zeros((20, 3)))
