@@ -42,6 +42,7 @@ class CheckpointManager:
     def write_config(self, config: dict[str, Any], ignore: tuple[str, ...] = ()) -> None:
         """Writes config.json; if one exists (a resumed run), it must agree with `config`
         on every key not in `ignore`, else ValueError names the differing keys."""
+        config = json.loads(json.dumps(config))  # tuples -> lists, as read back
         if self.config_path.exists():
             old = json.loads(self.config_path.read_text())
             diff = sorted(k for k in set(old) | set(config)

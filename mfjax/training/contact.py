@@ -237,8 +237,8 @@ def train(data_root: str | Path | None, workdir: str | Path, model_config: cc.Co
                        "data": str(Path(data_root).absolute()) if data_root else "<memory>",
                        "num_train_records": r}, ignore=("data",))
     metrics = MetricsWriter(workdir / "metrics.jsonl")
-    params = cc.init_params(model_config, jax.random.key(tc.seed + 1),
-                            records["traj"].shape[2])
+    params = jax.jit(cc.init_params, static_argnums=(0, 2))(
+        model_config, jax.random.key(tc.seed + 1), records["traj"].shape[2])
     state = TrainState(jnp.zeros((), jnp.int32), params, opt.init(params))
     state = jax.device_put(state, mesh_lib.replicated(mesh))
     restored = ckpt.restore(state)
@@ -355,6 +355,7 @@ def evaluate(params, config: cc.ContactConfig, data_root: str | Path | None = No
     n = traj.shape[0] if max_records is None else min(traj.shape[0], int(max_records))
     f = traj.shape[1]
     rows = [(i, s) for i in range(n) for s in starts if s < f - 1]
+    row_id = {r: j for j, r in enumerate(rows)}
     out = {k: [] for k in ("dist", "cos", "active", "moving", "row")}
     for ng in (1, 2):
         sel_rows = [r for r in rows if int(active[r[0]].sum()) == ng]
@@ -367,7 +368,7 @@ def evaluate(params, config: cc.ContactConfig, data_root: str | Path | None = No
             e = np.minimum(s + horizon, f - 1)
             p, t = traj[i, s], traj[i, e]
             keys = jax.vmap(lambda j: jax.random.fold_in(jax.random.key(seed), j))(
-                jnp.asarray([rows.index(r) for r in pad]))
+                jnp.asarray([row_id[r] for r in pad]))
             res = jax.device_get(fn(params, jnp.asarray(p), jnp.asarray(t), keys))
             grasp = paths[i, :, s]
             motion = paths[i, :, e] - grasp

@@ -291,7 +291,7 @@ def train_step(state: TrainState, data: dict[str, jax.Array], idx: jax.Array, *,
     (_, terms), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
     updates, opt_state = opt.update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
-    terms["grad_norm"] = optax.global_norm(grads)
+    terms["grad_norm"] = optax.tree.norm(grads)
     terms["lr"] = sched(state.step)
     return TrainState(state.step + 1, params, opt_state), terms
 
@@ -314,8 +314,10 @@ class Trainer:
 
     def step(self, state: TrainState, step: int) -> tuple[TrainState, dict]:
         """Runs step number `step` (0-based; must equal state.step)."""
+        # Bookkeeping fields do not change the step: keep them out of the compile key.
+        tc = dataclasses.replace(self.train_config, save_every=1, log_every=1)
         return train_step(state, self.data, self.batch(step), model_config=self.model_config,
-                          tc=self.train_config, mesh=self.mesh)
+                          tc=tc, mesh=self.mesh)
 
 
 def make_trainer(model_config: CVAEConfig, tc: TrainConfig, trajectories: np.ndarray,
