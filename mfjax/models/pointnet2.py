@@ -119,10 +119,13 @@ def ball_query(
     d2 = _squared_distances(jnp.asarray(centers, jnp.float32), jnp.asarray(points, jnp.float32))
     valid = jnp.ones((n,), bool) if mask is None else jnp.asarray(mask, bool)
     inside = (d2 < radius * radius) & valid[None, :]
-    # The k smallest indices among the inside points: top_k of -index.
-    order_key = jnp.where(inside, jnp.arange(n, dtype=jnp.int32)[None, :], n)
-    neg, _ = jax.lax.top_k(-order_key, k_eff)
-    idx = -neg  # [S, k_eff], ascending; n marks an empty slot.
+    # The first k inside points in index order: the running count of inside points is
+    # non-decreasing along N, so the j-th inside point is where the count first reaches
+    # j + 1 (a binary search, O(S k log N); n when there are fewer than j + 1).
+    count = jnp.cumsum(inside, axis=1, dtype=jnp.int32)
+    targets = jnp.arange(1, k_eff + 1, dtype=jnp.int32)
+    idx = jax.vmap(lambda c: jnp.searchsorted(c, targets, side="left"))(count)
+    idx = idx.astype(jnp.int32)  # [S, k_eff], ascending; n marks an empty slot.
     nearest = jnp.argmin(jnp.where(valid[None, :], d2, _BIG), axis=-1).astype(jnp.int32)
     first = jnp.where(idx[:, 0] < n, idx[:, 0], nearest)
     idx = jnp.where(idx < n, idx, first[:, None]).astype(jnp.int32)
