@@ -1,0 +1,241 @@
+"""The xArm6 model: MJCF loading, mounting on the table, forward kinematics by MJX.
+
+`Arm` holds what does not change (the MJX model, joint limits, site and geom ids); a
+`Mount` places an arm's base in the table frame (metres, z up, table at z = 0), so two
+arms (one per gripper) share one `Arm` and differ only in their `Mount` (vmap over it).
+Joint vectors `q` are the six arm joints [6] in radians, the published joint angles.
+
+  arm = robot.load_arm()
+  mounts = robot.default_mounts()            # Mount with pos [2, 3], yaw [2]
+  tip = robot.fingertip(arm, robot.mount_at(mounts, 0), q)   # [3], table frame
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+from mujoco import mjx
+
+MJCF_PATH = Path(__file__).resolve().parents[2] / "data" / "robot" / "xarm6.xml"
+NUM_JOINTS = 6
+JOINT_NAMES = tuple(f"joint{i}" for i in range(1, 7))
+# Capsules the cloth collides with (the fingers are left out: they close on the cloth).
+CLOTH_GEOMS = ("link1", "link2", "link3", "link4", "link5", "link6", "palm")
+# Capsules checked against the table (the fingers touch the cloth on the table).
+TABLE_GEOMS = ("link2", "link3", "link4", "link5", "link6", "palm")
+# xArm6 published maximum joint speed: 180 deg/s on every joint.
+JOINT_SPEED_LIMIT = float(np.pi)
+# A tool-down configuration above the table in front of the base (radians); the IK's
+# default start. Fingertip at about (0.35, 0, 0.15) in the base frame.
+HOME_Q = (0.0, -0.2, -1.0, 0.0, 1.2, 0.0)
+
+
+@struct.dataclass
+class Mount:
+    """Where an arm's base stands in the table frame.
+
+    pos: float32 [3] (or [G, 3] for several arms), base origin, metres.
+    yaw: float32 [] (or [G]), rotation of the base about z, radians.
+    """
+
+    pos: jax.Array
+    yaw: jax.Array
+
+    def rotation(self) -> jax.Array:
+        c, s = jnp.cos(self.yaw), jnp.sin(self.yaw)
+        z, o = jnp.zeros_like(c), jnp.ones_like(c)
+        return jnp.stack([jnp.stack([c, -s, z], -1), jnp.stack([s, c, z], -1),
+                          jnp.stack([z, z, o], -1)], -2)
+
+    def to_table(self, p: jax.Array) -> jax.Array:
+        """Base-frame points [..., 3] to the table frame (one mount)."""
+        return p @ self.rotation().T + self.pos
+
+    def to_base(self, p: jax.Array) -> jax.Array:
+        """Table-frame points [..., 3] to the base frame (one mount)."""
+        return (p - self.pos) @ self.rotation()
+
+
+@struct.dataclass
+class Arm:
+    """One xArm6 (with gripper) for JAX.
+
+    model: the MJX model (leaves: arrays).
+    q_lower, q_upper: float32 [6], joint limits, rad.
+    qd_max: float32 [6], joint speed limits, rad/s.
+    home: float32 [6], the default start configuration.
+    Static: mj_model (the MuJoCo C model, for rendering/host work), fingertip_site,
+    flange_site, cloth_geoms / table_geoms (geom ids of the collision capsules), nq.
+    """
+
+    model: mjx.Model
+    q_lower: jax.Array
+    q_upper: jax.Array
+    qd_max: jax.Array
+    home: jax.Array
+    mj_model: mujoco.MjModel = struct.field(pytree_node=False)
+    fingertip_site: int = struct.field(pytree_node=False)
+    flange_site: int = struct.field(pytree_node=False)
+    cloth_geoms: tuple = struct.field(pytree_node=False)
+    table_geoms: tuple = struct.field(pytree_node=False)
+    nq: int = struct.field(pytree_node=False)
+
+
+def load_arm(path: str | Path | None = None) -> Arm:
+    """Loads the arm MJCF (default `data/robot/xarm6.xml`) and checks what mfjax needs."""
+    path = Path(path or MJCF_PATH)
+    if not path.is_file():
+        raise ValueError(f"load_arm: no MJCF file at {path}")
+    m = mujoco.MjModel.from_xml_path(str(path))
+    names = [m.joint(i).name for i in range(m.njnt)]
+    if tuple(names[:NUM_JOINTS]) != JOINT_NAMES:
+        raise ValueError(f"load_arm: {path} must start with joints {JOINT_NAMES}, has {names}")
+    ids = {}
+    for site in ("fingertip", "flange"):
+        ids[site] = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, site)
+        if ids[site] < 0:
+            raise ValueError(f"load_arm: {path} has no site {site!r}")
+
+    def geoms(names):
+        out = tuple(mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, g) for g in names)
+        bad = [g for g, i in zip(names, out) if i < 0 or m.geom_type[i] != mujoco.mjtGeom.mjGEOM_CAPSULE]
+        if bad:
+            raise ValueError(f"load_arm: {path} lacks capsule geoms {bad}")
+        return out
+
+    lim = np.asarray(m.jnt_range[:NUM_JOINTS], np.float32)
+    return Arm(model=mjx.put_model(m), q_lower=jnp.asarray(lim[:, 0]), q_upper=jnp.asarray(lim[:, 1]),
+               qd_max=jnp.full(NUM_JOINTS, JOINT_SPEED_LIMIT, jnp.float32),
+               home=jnp.asarray(HOME_Q, jnp.float32), mj_model=m,
+               fingertip_site=ids["fingertip"], flange_site=ids["flange"],
+               cloth_geoms=geoms(CLOTH_GEOMS), table_geoms=geoms(TABLE_GEOMS), nq=m.nq)
+
+
+def default_mounts(x: float = 0.6, y: float = 0.0) -> Mount:
+    """Two arms beside the table, at (-x, y) facing +x and (+x, y) facing -x.
+
+    Arm 0 serves the left half (x < 0), arm 1 the right half (assign contacts with
+    `robot.assign_arms`). With x = 0.6 each arm reaches 98.5 % of its half of the box
+    |x| <= 0.45, |y| <= 0.5, z in {0, 0.15, 0.3} (0.1 m grid; misses: the far corners at
+    x ~ 0, |y| = 0.5); one arm in front of the hem (y = -0.55) reached only ~60 % of the
+    box, so the paper's two-gripper stages need two arms. Measured by `plan.reachability`.
+    """
+    pos = jnp.asarray([[-x, y, 0.0], [x, y, 0.0]], jnp.float32)
+    return Mount(pos=pos, yaw=jnp.asarray([0.0, np.pi], jnp.float32))
+
+
+def mount_at(mounts: Mount, i: int) -> Mount:
+    """Mount i of a batch of mounts."""
+    return jax.tree.map(lambda a: a[i], mounts)
+
+
+def mjx_kinematics(arm: Arm, q: jax.Array) -> mjx.Data:
+    """`mjx.kinematics` at joint angles q [6] (fingers open), base frame: the reference
+    `frames` is tested against (it compiles to a much larger program: ~9 s on 2 cores)."""
+    qpos = jnp.zeros(arm.nq, jnp.float32).at[:NUM_JOINTS].set(q.astype(jnp.float32))
+    d = mjx.make_data(arm.model).replace(qpos=qpos)
+    return mjx.kinematics(arm.model, d)
+
+
+def _quat_to_mat(w):
+    a, b, c, d = w[..., 0], w[..., 1], w[..., 2], w[..., 3]
+    return jnp.stack([
+        jnp.stack([a * a + b * b - c * c - d * d, 2 * (b * c - a * d), 2 * (b * d + a * c)], -1),
+        jnp.stack([2 * (b * c + a * d), a * a - b * b + c * c - d * d, 2 * (c * d - a * b)], -1),
+        jnp.stack([2 * (b * d - a * c), 2 * (c * d + a * b), a * a - b * b - c * c + d * d], -1),
+    ], -2)
+
+
+def _axis_angle(axis, angle):
+    x, y, z = axis[0], axis[1], axis[2]
+    c, s = jnp.cos(angle), jnp.sin(angle)
+    k = jnp.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+    return jnp.eye(3) + s * k + (1.0 - c) * (k @ k)
+
+
+@struct.dataclass
+class Frames:
+    """World (base-frame) placement of the arm's bodies, sites and geoms.
+
+    body_pos [nbody, 3], body_rot [nbody, 3, 3]; site_pos [nsite, 3], site_rot
+    [nsite, 3, 3]; geom_pos [ngeom, 3], geom_rot [ngeom, 3, 3].
+    """
+
+    body_pos: jax.Array
+    body_rot: jax.Array
+    site_pos: jax.Array
+    site_rot: jax.Array
+    geom_pos: jax.Array
+    geom_rot: jax.Array
+
+
+def frames(arm: Arm, q: jax.Array) -> Frames:
+    """Forward kinematics of the arm's tree at joint angles q [6] (fingers open), from the
+    MJX model's arrays (body_pos/quat, jnt_axis/pos, site and geom offsets).
+
+    The same numbers as `mjx.kinematics` for this model (tested), written for a tree of
+    bodies with at most one hinge or slide joint each, which compiles ~20x smaller: IK
+    differentiates it every iteration.
+    """
+    m = arm.mj_model  # static structure (parents, joint types) from the C model
+    mx = arm.model
+    qpos = jnp.zeros(arm.nq, jnp.float32).at[:NUM_JOINTS].set(q.astype(jnp.float32))
+    pos = [jnp.zeros(3)]
+    rot = [jnp.eye(3)]
+    for b in range(1, m.nbody):
+        par = int(m.body_parentid[b])
+        p = pos[par] + rot[par] @ mx.body_pos[b]
+        r = rot[par] @ _quat_to_mat(mx.body_quat[b])
+        if m.body_jntnum[b] == 1:
+            j = int(m.body_jntadr[b])
+            qj = qpos[int(m.jnt_qposadr[j])]
+            anchor = p + r @ mx.jnt_pos[j]
+            if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE:
+                rj = _axis_angle(mx.jnt_axis[j], qj)
+                p = anchor + r @ (rj @ (-mx.jnt_pos[j]))
+                r = r @ rj
+            elif m.jnt_type[j] == mujoco.mjtJoint.mjJNT_SLIDE:
+                p = p + r @ (mx.jnt_axis[j] * qj)
+            else:
+                raise ValueError(f"frames: body {b} has an unsupported joint type")
+        elif m.body_jntnum[b] > 1:
+            raise ValueError(f"frames: body {b} has {m.body_jntnum[b]} joints (at most 1)")
+        pos.append(p)
+        rot.append(r)
+    bp, br = jnp.stack(pos), jnp.stack(rot)
+    sb, gb = np.asarray(m.site_bodyid), np.asarray(m.geom_bodyid)
+    sp = bp[sb] + jnp.einsum("nij,nj->ni", br[sb], mx.site_pos)
+    sr = br[sb] @ _quat_to_mat(mx.site_quat)
+    gp = bp[gb] + jnp.einsum("nij,nj->ni", br[gb], mx.geom_pos)
+    gr = br[gb] @ _quat_to_mat(mx.geom_quat)
+    return Frames(body_pos=bp, body_rot=br, site_pos=sp, site_rot=sr, geom_pos=gp, geom_rot=gr)
+
+
+def fingertip_pose(arm: Arm, mount: Mount, q: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(position [3], rotation [3, 3]) of the fingertip site in the table frame.
+
+    The rotation's third column is the tool axis (it points from the flange to the tip).
+    """
+    f = frames(arm, q)
+    r = mount.rotation()
+    return mount.to_table(f.site_pos[arm.fingertip_site]), r @ f.site_rot[arm.fingertip_site]
+
+
+def fingertip(arm: Arm, mount: Mount, q: jax.Array) -> jax.Array:
+    """Fingertip position [3] in the table frame."""
+    return fingertip_pose(arm, mount, q)[0]
+
+
+def flange_pose(arm: Arm, q: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(position [3], rotation [3, 3]) of the flange (the DH frame 6) in the base frame."""
+    f = frames(arm, q)
+    return f.site_pos[arm.flange_site], f.site_rot[arm.flange_site]
+
+
+def clip_to_limits(arm: Arm, q: jax.Array) -> jax.Array:
+    return jnp.clip(q, arm.q_lower, arm.q_upper)

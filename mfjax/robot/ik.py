@@ -1,0 +1,111 @@
+"""Inverse kinematics of the fingertip in JAX: damped least squares on MJX Jacobians.
+
+Position has priority; the tool axis is pulled towards straight down (a grasp from
+above) in the position task's null space, so it never costs position accuracy. Every
+iteration is projected onto the joint limits. The iteration count is static (a
+`fori_loop`), so the solve jit-compiles once and vmaps over targets, arms and garments.
+A target is `reachable` when the final position residual is below `tol`, and `collides`
+when a link capsule of the solution dips below the table (see `capsules.table_clearance`).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from mfjax.robot import capsules as caps
+from mfjax.robot.arm import Arm, Mount, clip_to_limits, fingertip_pose
+
+DOWN = (0.0, 0.0, -1.0)
+
+
+@struct.dataclass
+class IKResult:
+    """q: float32 [6] joint angles (within limits); position: float32 [3] the fingertip
+    there (table frame); residual: float32 [] |target - position|, m; reachable: bool [];
+    collides: bool [] (a link capsule below the table); clearance: float32 [] (m, the
+    lowest capsule surface above the table)."""
+
+    q: jax.Array
+    position: jax.Array
+    residual: jax.Array
+    reachable: jax.Array
+    collides: jax.Array
+    clearance: jax.Array
+
+
+def _pose_and_jacobians(arm, mount, q):
+    def f(qq):
+        p, r = fingertip_pose(arm, mount, qq)
+        v = jnp.concatenate([p, r[:, 2]])
+        return v, v
+
+    jac, val = jax.jacfwd(f, has_aux=True)(q)
+    return val[:3], val[3:], jac[:3], jac[3:]
+
+
+def _damped_pinv_step(jac, err, damping):
+    """J^T (J J^T + damping^2 I)^-1 err and the damped pseudo-inverse [6, m]."""
+    m = jac.shape[0]
+    pinv = jac.T @ jnp.linalg.inv(jac @ jac.T + damping**2 * jnp.eye(m, dtype=jac.dtype))
+    return pinv @ err, pinv
+
+
+def solve_ik(arm: Arm, mount: Mount, target: jax.Array, q_init: jax.Array | None = None, *,
+             iterations: int = 40, damping: float = 0.02, orient_weight: float = 0.3,
+             max_step: float = 0.4, tol: float = 1e-3, table_height: float = 0.0,
+             table_margin: float = 0.0) -> IKResult:
+    """Joint angles that put the fingertip at `target` (one arm, one target).
+
+    Args:
+      arm, mount: the arm and where it stands.
+      target: float32 [3], table frame, metres.
+      q_init: float32 [6] start (default `arm.home`); warm-start along a path.
+      iterations: static number of damped least-squares steps.
+      damping: the DLS damping (m); larger is steadier near singularities, slower.
+      orient_weight: gain of the secondary tool-down task (0 disables it).
+      max_step: rad, largest joint change per iteration (trust region).
+      tol: m, a target is reachable if the residual ends below it.
+      table_height, table_margin: a solution collides if a table capsule comes closer
+        than `table_margin` to the plane z = table_height.
+    Returns:
+      IKResult.
+    """
+    q0 = arm.home if q_init is None else q_init
+    q0 = clip_to_limits(arm, q0.astype(jnp.float32))
+    target = jnp.asarray(target, jnp.float32)
+    down = jnp.asarray(DOWN, jnp.float32)
+
+    def body(_, q):
+        p, axis, jp, ja = _pose_and_jacobians(arm, mount, q)
+        dq1, pinv = _damped_pinv_step(jp, target - p, damping)
+        null = jnp.eye(q.shape[0], dtype=q.dtype) - pinv @ jp
+        ja_n = ja @ null
+        dq2, _ = _damped_pinv_step(ja_n, orient_weight * (down - axis) - ja @ dq1, 0.1)
+        dq = dq1 + null @ dq2
+        n = jnp.linalg.norm(dq)
+        dq = dq * jnp.minimum(1.0, max_step / jnp.maximum(n, 1e-12))
+        return clip_to_limits(arm, q + dq)
+
+    q = jax.lax.fori_loop(0, iterations, body, q0)
+    pos, _ = fingertip_pose(arm, mount, q)
+    res = jnp.linalg.norm(target - pos)
+    clear = caps.table_clearance(arm, mount, q, table_height)
+    return IKResult(q=q, position=pos, residual=res, reachable=res < tol,
+                    collides=clear < table_margin, clearance=clear)
+
+
+def solve_ik_multistart(arm: Arm, mount: Mount, target: jax.Array, key: jax.Array,
+                        num_starts: int = 4, **kwargs) -> IKResult:
+    """`solve_ik` from `arm.home` and `num_starts - 1` random starts within the limits;
+    returns the best (reachable and collision-free first, then smallest residual)."""
+    lo, hi = arm.q_lower, arm.q_upper
+    # Random starts in the central part of the range (the +-360 deg joints wrap).
+    lo_s, hi_s = jnp.maximum(lo, -jnp.pi), jnp.minimum(hi, jnp.pi)
+    rnd = jax.random.uniform(key, (num_starts - 1, lo.shape[0]), minval=lo_s, maxval=hi_s)
+    starts = jnp.concatenate([arm.home[None], rnd], axis=0)
+    res = jax.vmap(lambda q0: solve_ik(arm, mount, target, q0, **kwargs))(starts)
+    score = res.residual + jnp.where(res.collides, 1.0, 0.0)
+    i = jnp.argmin(score)
+    return jax.tree.map(lambda a: a[i], res)
