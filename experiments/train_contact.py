@@ -56,6 +56,8 @@ def parse_args(argv=None):
     p.add_argument("--model", default="base", choices=sorted(PRESETS))
     p.add_argument("--model-override", default="{}",
                    help='JSON dict of ContactConfig fields, e.g. \'{"heat_sigma": 0.1}\'')
+    p.add_argument("--time-limit-min", type=float,
+                   help="stop training (checkpointed; rerun to resume) after this many minutes")
     p.add_argument("--eval-only", action="store_true")
     p.add_argument("--no-eval", action="store_true")
     p.add_argument("--eval-split", default="test")
@@ -109,8 +111,9 @@ def main(argv=None) -> int:
             warmup_steps=args.warmup_steps, decay=args.decay, weight_decay=args.weight_decay,
             clip_norm=args.clip_norm, seed=args.seed, save_every=args.save_every,
             log_every=args.log_every, horizon=args.horizon, rotation_deg=args.rotation_deg)
+        limit = None if args.time_limit_min is None else 60.0 * args.time_limit_min
         state = tr.train(args.data, workdir, mc, tc, records=train_recs,
-                         progress=not args.no_progress)
+                         progress=not args.no_progress, time_limit_s=limit)
         params = state.params
     if args.no_eval:
         return 0

@@ -18,7 +18,7 @@ N = 256
 @pytest.fixture(scope="module")
 def setup():
     cfg = cc.tiny_config(N)
-    params = cc.init_params(cfg, jax.random.key(0), N)
+    params = jax.jit(cc.init_params, static_argnums=(0, 2))(cfg, jax.random.key(0), N)
     rec = synthetic_records(1, seed=3, num_points=N)[0]
     return cfg, params, rec
 
@@ -169,3 +169,11 @@ def test_train_resume_equals_uninterrupted(tmp_path):
     with pytest.raises(ValueError, match="different configuration"):
         tr.train(None, tmp_path / "b", cfg, tr.ContactTrainConfig(steps=4, batch_size=4, lr=1.0),
                  records=recs, progress=False)
+
+
+def test_benchmark_ensemble_reports(setup):
+    cfg, params, _ = setup
+    r = ct.benchmark_ensemble(num_samples=8, num_points=N, repeats=2, params=params, config=cfg)
+    assert r["what"] == "ensemble" and r["num_samples"] == 8 and r["num_points"] == N
+    assert 0 < r["ms_min"] <= r["ms"] and 0 < r["network_ms"]
+    json.dumps(r)

@@ -213,9 +213,13 @@ def check_records(records: dict[str, np.ndarray], config: cc.ContactConfig,
 def train(data_root: str | Path | None, workdir: str | Path, model_config: cc.ContactConfig,
           tc: ContactTrainConfig, devices: Sequence[jax.Device] | None = None,
           progress: bool = True, records: dict[str, np.ndarray] | None = None,
-          on_step: Callable[[int, dict], None] | None = None) -> TrainState:
+          on_step: Callable[[int, dict], None] | None = None,
+          time_limit_s: float | None = None) -> TrainState:
     """Trains (or resumes) a contact-model run in `workdir` on the train split of
     `data_root` (or on in-memory `records` with "traj", "paths", "active").
+
+    With `time_limit_s`, training stops (checkpointed, exported) after the first step
+    that ends past the limit; running again with the same settings resumes.
 
     Writes workdir/config.json, checkpoints/, metrics.jsonl and at the end
     workdir/contact.safetensors + contact.json.
@@ -252,7 +256,8 @@ def train(data_root: str | Path | None, workdir: str | Path, model_config: cc.Co
                        "load_s": load_s})
     bsh = mesh_lib.batch_sharding(mesh)
     bar = Progress(start, tc.steps, "train_contact", enable=progress)
-    t_log, n_log = time.perf_counter(), 0
+    t_start = time.perf_counter()
+    t_log, n_log = t_start, 0
     try:
         for step in range(start, tc.steps):
             idx = batch_indices(r, tc.batch_size, tc.seed, step).astype(np.int32)
@@ -271,9 +276,15 @@ def train(data_root: str | Path | None, workdir: str | Path, model_config: cc.Co
                     raise FloatingPointError(f"loss is {vals['loss']} at step {done}")
                 bar.update(0, loss=vals["loss"], heat=vals["heat_mse"], dir=vals["dir_loss"])
             bar.update(1)
-            ckpt.maybe_save(done, state, force=(done == tc.steps))
+            out_of_time = (time_limit_s is not None
+                           and time.perf_counter() - t_start > time_limit_s)
+            ckpt.maybe_save(done, state, force=(done == tc.steps) or out_of_time)
             if on_step is not None:
                 on_step(done, terms)
+            if out_of_time and done < tc.steps:
+                metrics.write({"step": done, "event": "time_limit",
+                               "elapsed_s": time.perf_counter() - t_start})
+                break
     finally:
         bar.close()
         ckpt.wait()
