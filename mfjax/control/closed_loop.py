@@ -116,7 +116,8 @@ def _plan(planner: Planner, points, text_embedding, key):
 
 def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothState,
                      point_ids, stage_embeddings, stage_grippers: Sequence[int], key,
-                     config: LoopConfig = LoopConfig()):
+                     config: LoopConfig = LoopConfig(),
+                     stage_lower_half: Sequence[bool] | None = None):
     """Folds one garment through its stages in closed loop.
 
     Args:
@@ -128,14 +129,20 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
       stage_grippers: static tuple of S gripper counts (1 or 2).
       key: PRNG key.
       config: LoopConfig (static).
+      stage_lower_half: static tuple of S flags: restrict the stage's first grasp to the
+        lower half of the garment (MetaFold's rule for bottom-up folds). Default: the
+        two-gripper stages.
     Returns:
       (final ClothState, LoopTrace).
     """
     config.validate()
     k, spf = config.replan_frames, config.steps_per_frame
     horizon = 1 if config.mode == "next_step" else k
+    if stage_lower_half is None:
+        stage_lower_half = tuple(g == 2 for g in stage_grippers)
     frames_all, contacts_all, valid_all, used_all = [], [], [], []
     for s, num_grippers in enumerate(stage_grippers):
+        lower_half = bool(stage_lower_half[s])
         emb = stage_embeddings[s]
         key, k_stage = jax.random.split(key)
 
@@ -158,7 +165,7 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
             motion = jnp.max(jnp.linalg.norm(traj[-1] - traj[0], axis=-1))
             now_done = done | ((r > 0) & (motion < config.done_motion))
             # Grasp: a new one at the stage's first plan; afterwards keep the held points.
-            if num_grippers == 2:
+            if lower_half:
                 region = contact_sel.lower_half_mask(pts)
             else:
                 region = jnp.ones(pts.shape[0], bool)

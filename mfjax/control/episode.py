@@ -49,6 +49,11 @@ class StagePlan:
     grippers: tuple[int, ...]
     scores: list[float]
 
+    @property
+    def lower_half(self) -> tuple[bool, ...]:
+        """Stages whose first grasp is restricted to the garment's lower half (bottom-up)."""
+        return tuple(t.endswith("/bottom-up") for t in self.task_ids)
+
 
 def plan_stages(instruction: str, category: str, encoder=None, complete: bool = True) -> StagePlan:
     """Matches the instruction to its stages for `category` and embeds each stage.
@@ -76,9 +81,10 @@ def observation_ids(num_vertices: int, num_points: int, seed: int) -> np.ndarray
 
 
 @functools.lru_cache(maxsize=None)
-def _loop_fn(stage_grippers: tuple[int, ...], config: LoopConfig):
+def _loop_fn(stage_grippers: tuple[int, ...], lower_half: tuple[bool, ...], config: LoopConfig):
     def one(planner, model, state, point_ids, emb, key):
-        return fold_closed_loop(planner, model, state, point_ids, emb, stage_grippers, key, config)
+        return fold_closed_loop(planner, model, state, point_ids, emb, stage_grippers, key,
+                                config, lower_half)
     return jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0, None, 0)))
 
 
@@ -93,8 +99,9 @@ def run_closed_loop(planner: Planner, garments: Sequence, stages: StagePlan, see
     state = jax.vmap(sim.init)(model)
     n = planner.cvae_config.num_points
     ids = np.stack([observation_ids(g.num_vertices, n, seed + i) for i, g in enumerate(garments)])
-    keys = jax.random.split(jax.random.PRNGKey(seed), len(garments))
-    fn = _loop_fn(tuple(stages.grippers), config)
+    # Garment i's key depends on (seed, i) only, so a garment folds the same alone or in a batch.
+    keys = jnp.stack([jax.random.fold_in(jax.random.PRNGKey(seed), i) for i in range(len(garments))])
+    fn = _loop_fn(tuple(stages.grippers), stages.lower_half, config)
     final, trace = fn(planner, model, state, jnp.asarray(ids), jnp.asarray(stages.embeddings), keys)
     return {"final": np.asarray(final.positions), "counts": np.array([g.num_vertices for g in garments]),
             "frames": np.asarray(trace.frames), "trace": jax.tree.map(np.asarray, trace),

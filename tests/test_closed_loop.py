@@ -1,0 +1,93 @@
+"""Closed loop mechanics with small random-weight models (the shipped models are tested
+by the evaluation tests): shapes, finiteness, grasps, batching, ablation switches."""
+
+import jax
+import numpy as np
+import pytest
+
+from mfjax import sim
+from mfjax.control import episode
+from mfjax.control.closed_loop import LoopConfig, Planner
+from mfjax.garments import sample_garments
+from mfjax.models import contact_cvae as cc
+from mfjax.models import trajectory_cvae as tc
+from mfjax.models.pointnet2 import SALevel
+
+N = 128
+CVAE = tc.CVAEConfig(num_points=N, text_dim=8, lang_dim=16, latent_dim=8, d_model=32,
+                     num_heads=2, enc_layers=1, dec_layers=1, num_tokens=32,
+                     sa_levels=(SALevel(32, 0.3, 8, (16, 32)), SALevel(8, 0.6, 8, (32, 32))),
+                     global_mlp=(32, 64), fp_mlps=((64, 32), (32, 32), (32, 32)), head_mlp=(32,))
+CONTACT = cc.tiny_config(N)
+LOOP = LoopConfig(replan_frames=3, max_replans=2, settle_frames=1, steps_per_frame=2,
+                  num_samples=8)
+
+
+@pytest.fixture(scope="module")
+def planner():
+    return Planner(tc.init_params(CVAE, jax.random.PRNGKey(0)),
+                   cc.init_params(CONTACT, jax.random.PRNGKey(1), N), CVAE, CONTACT)
+
+
+@pytest.fixture(scope="module")
+def garments():
+    return sample_garments(2, "short-sleeve", 2, resolution=300)
+
+
+@pytest.fixture(scope="module")
+def stages():
+    rng = np.random.default_rng(0)
+    # One two-gripper stage keeps compile time small; one-gripper stages are exercised by
+    # the evaluation tests with the shipped models.
+    return episode.StagePlan(["short-sleeve/bottom-up"],
+                             rng.normal(size=(1, 8)).astype(np.float32), (2,), [1.0])
+
+
+@pytest.fixture(scope="module")
+def batch_run(planner, garments, stages):
+    return episode.run_closed_loop(planner, garments, stages, seed=0, config=LOOP)
+
+
+def test_shapes_and_finiteness(batch_run, garments):
+    frames = batch_run["frames"]
+    per_stage = LOOP.max_replans * LOOP.replan_frames + LOOP.settle_frames
+    assert frames.shape[:2] == (len(garments), per_stage)
+    for b, g in enumerate(garments):
+        assert np.all(np.isfinite(frames[b, :, : g.num_vertices]))
+        assert not int(batch_run["error_bits"][b]) & sim.NONFINITE
+    tr = batch_run["trace"]
+    assert tr.contacts.shape == (len(garments), 1, LOOP.max_replans, 2, 3)
+    assert np.all(tr.plans_used >= 1) and np.all(tr.plans_used <= LOOP.max_replans)
+
+
+def test_contacts_lie_on_the_garment(batch_run, garments):
+    tr = batch_run["trace"]
+    for b, g in enumerate(garments):
+        c = tr.contacts[b, 0, 0][tr.contact_valid[b, 0, 0]]
+        d = np.min(np.linalg.norm(g.vertices[None] - c[:, None], axis=-1), axis=1)
+        assert np.all(d < 1e-4), d  # contacts are observed points (mesh vertices)
+        # Two-gripper stage, first grasp restricted to the lower half of the garment.
+        lo = 0.5 * (g.vertices[:, 1].min() + g.vertices[:, 1].max())
+        assert np.all(c[:, 1] <= lo + 0.02)  # the observed cloud's own middle
+
+
+def test_batch_equals_single(planner, garments, stages, batch_run):
+    # Garment 0 folded alone equals garment 0 inside the padded batch of two.
+    alone = episode.run_closed_loop(planner, garments[:1], stages, seed=0, config=LOOP)
+    v = garments[0].num_vertices
+    np.testing.assert_allclose(alone["final"][0, :v], batch_run["final"][0, :v], atol=2e-4)
+
+
+@pytest.mark.parametrize("mode", ["no_contact", "open_loop", "next_step"])
+def test_ablation_modes_run(planner, garments, stages, mode):
+    cfg = LoopConfig(replan_frames=3, max_replans=2, settle_frames=1, steps_per_frame=2,
+                     num_samples=8, mode=mode)
+    out = episode.run_closed_loop(planner, garments[:1], stages, seed=0, config=cfg)
+    assert np.all(np.isfinite(out["final"][0, : garments[0].num_vertices]))
+
+
+def test_bad_config_is_rejected():
+    with pytest.raises(ValueError, match="mode"):
+        LoopConfig(mode="teleport").validate()
+    with pytest.raises(ValueError, match="replan_frames"):
+        LoopConfig(replan_frames=0).validate()
