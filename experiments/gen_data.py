@@ -1,13 +1,23 @@
 """Generate the folding dataset with the heuristic oracle, or validate one.
 
   python -m experiments.gen_data --out DIR [--garments-per-category N] [--seed S] [--batch B]
+                                 [--resolution R] [--workers W]
   python -m experiments.gen_data --validate DIR
 
 Default: MetaFold's 1210 garments in its proportions (666 no-sleeve, 121 short-sleeve,
 146 long-sleeve, 277 pants), every stage of the default and the mirrored/reordered fold
 sequences. A killed run started again with the same arguments resumes where it stopped;
-the same seed gives byte-identical shards. Uses every local device (the garment batch is
-sharded over them).
+the same seed gives byte-identical shards whatever the number of devices or processes.
+Every local device is used (one shard of B garments per device at a time).
+
+Several processes (one per host, or several on one host), each writing its share of the
+shards (shard i -> process i % P) into one shared directory; process 0 writes the
+manifest once every shard is there:
+
+  python -m experiments.gen_data --out DIR ... --coordinator HOST0:PORT \\
+      --num-processes P --process-id I
+
+(or the environment variables MFJAX_COORDINATOR, MFJAX_NUM_PROCESSES, MFJAX_PROCESS_ID).
 """
 
 from __future__ import annotations
@@ -28,29 +38,61 @@ def parse_args(argv=None):
                    help="garments of each category (default: the paper's 666/121/146/277)")
     p.add_argument("--categories", default="no-sleeve,short-sleeve,long-sleeve,pants")
     p.add_argument("--resolution", type=int, default=2000, help="target vertices per garment")
-    p.add_argument("--batch", type=int, default=16, help="garments per jit(vmap) call / shard")
+    p.add_argument("--batch", type=int, default=16,
+                   help="garments per shard, folded together on one device")
     p.add_argument("--variants", choices=("all", "default"), default="all")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--test-every", type=int, default=5,
                    help="garment id divisible by this goes to the test split")
+    p.add_argument("--frames", type=int, default=20, help="recorded frames per stage (+1)")
+    p.add_argument("--steps-per-frame", type=int, default=6)
+    p.add_argument("--workers", type=int, default=None,
+                   help="CPU processes for meshing/metrics/writing (default: 0 on a CPU-only "
+                        "machine, else min(15, cores - 1))")
     p.add_argument("--max-shards", type=int, default=None,
-                   help="stop after this many new shards (for benchmarks; no manifest)")
+                   help="stop after this many new shards (no manifest; for benchmarks)")
+    p.add_argument("--coordinator", default=os.environ.get("MFJAX_COORDINATOR"),
+                   help="HOST:PORT of process 0, for a multi-process run")
+    p.add_argument("--num-processes", type=int,
+                   default=int(os.environ.get("MFJAX_NUM_PROCESSES", "1")))
+    p.add_argument("--process-id", type=int, default=int(os.environ.get("MFJAX_PROCESS_ID", "0")))
+    p.add_argument("--wait-timeout", type=float, default=None,
+                   help="seconds process 0 waits for the other processes' shards (default: forever)")
+    p.add_argument("--compile-cache", default=None,
+                   help="persistent XLA compilation cache directory (reused across runs)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p.parse_args(argv)
 
 
 def validate(path: str) -> int:
-    from mfjax.dataset import validate_dataset
+    from mfjax.dataset import load_manifest, validate_dataset
     problems = validate_dataset(path)
     if problems:
         for pr in problems:
             print(f"problem: {pr}")
         print(f"{path}: {len(problems)} problem(s)")
         return 1
-    from mfjax.dataset import load_manifest
     m = load_manifest(path)
     print(json.dumps({"dataset": path, "sound": True, "num_records": m["num_records"],
-                      "num_records_per_split": m.get("num_records_per_split")}))
+                      "num_records_per_split": m.get("num_records_per_split"),
+                      "num_records_per_category": m.get("num_records_per_category")}))
     return 0
+
+
+def dataset_summary(path: str) -> dict:
+    """Oracle success per category and size on disk of a finalized dataset."""
+    import numpy as np
+
+    from mfjax.dataset import TrajectoryDataset
+    ds = TrajectoryDataset(path, split="all")
+    ok = ds.field("success")
+    per = {}
+    for c in sorted(set(ds.category.tolist())):
+        m = ds.category == c
+        per[c] = {"records": int(m.sum()), "success": round(float(ok[m].mean()), 4)}
+    size = sum(os.path.getsize(os.path.join(d, f)) for d, _, fs in os.walk(path) for f in fs)
+    return {"success_per_category": per, "success": round(float(np.mean(ok)), 4) if len(ok) else None,
+            "bytes_on_disk": int(size)}
 
 
 def main(argv=None) -> int:
@@ -60,10 +102,21 @@ def main(argv=None) -> int:
     if not args.out:
         print("gen_data: give --out DIR (or --validate DIR)", file=sys.stderr)
         return 2
+    if args.num_processes < 1 or not 0 <= args.process_id < args.num_processes:
+        print(f"gen_data: need 0 <= --process-id < --num-processes, got {args.process_id}/"
+              f"{args.num_processes}", file=sys.stderr)
+        return 2
     import jax
-    from tqdm import tqdm
+    if args.compile_cache:
+        jax.config.update("jax_compilation_cache_dir", args.compile_cache)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    if args.num_processes > 1:
+        if not args.coordinator:
+            print("gen_data: --num-processes > 1 needs --coordinator HOST:PORT", file=sys.stderr)
+            return 2
+        jax.distributed.initialize(coordinator_address=args.coordinator,
+                                   num_processes=args.num_processes, process_id=args.process_id)
 
-    from mfjax.dataset import ShardWriter, SplitRule
     from mfjax.folding import generate as gen
     from mfjax.garments.garment import CATEGORIES
 
@@ -76,37 +129,52 @@ def main(argv=None) -> int:
         garments = {c: gen.PAPER_GARMENTS[c] for c in cats}
     else:
         garments = {c: args.garments_per_category for c in cats}
-    config = gen.GenConfig(garments=garments, resolution=args.resolution, batch=args.batch,
-                           variants=args.variants, seed=args.seed, test_every=args.test_every)
-    shards = gen.plan_shards(config)
-    writer = ShardWriter(args.out, config.to_json(), SplitRule(modulus=args.test_every))
-    todo = [s for s in shards if not writer.done(s.index)]
-    total = gen.num_trajectories(config)
-    done_traj = total - sum(len(s.sequence) * len(s.garment_indices) for s in todo)
-    print(json.dumps({"out": args.out, "shards": len(shards), "to_do": len(todo),
-                      "trajectories": total, "devices": [str(d) for d in jax.local_devices()]}),
-          flush=True)
-    params = {c: gen.garment_params(config, c) for c in cats}
+    try:
+        config = gen.GenConfig(garments=garments, resolution=args.resolution, batch=args.batch,
+                               variants=args.variants, seed=args.seed, test_every=args.test_every,
+                               frames=args.frames, steps_per_frame=args.steps_per_frame)
+    except ValueError as e:
+        print(f"gen_data: {e}", file=sys.stderr)
+        return 2
+    workers = args.workers
+    if workers is None:
+        accel = jax.local_devices()[0].platform != "cpu"
+        workers = min(15, (os.cpu_count() or 1) - 1) if accel else 0
+    pid, nproc = args.process_id, args.num_processes
+    print(json.dumps({"out": args.out, "process": pid, "num_processes": nproc,
+                      "shards": len(gen.plan_shards(config)),
+                      "trajectories": gen.num_trajectories(config), "workers": workers,
+                      "devices": [str(d) for d in jax.local_devices()]}), flush=True)
     t0 = time.time()
-    made = 0
-    with tqdm(total=total, initial=done_traj, unit="traj", dynamic_ncols=True) as bar:
-        for n, spec in enumerate(todo):
-            if args.max_shards is not None and n >= args.max_shards:
-                break
-            records = gen.generate_shard(config, spec, params[spec.category])
-            writer.write(spec.index, records)
-            made += len(records)
-            bar.update(len(records))
-            bar.set_postfix(traj_per_s=f"{made / (time.time() - t0):.2f}")
-    if args.max_shards is not None and len(todo) > args.max_shards:
-        print(json.dumps({"stopped_after_shards": args.max_shards, "trajectories": made,
-                          "seconds": round(time.time() - t0, 1)}))
+    summary = gen.generate_dataset(config, args.out, process_index=pid, process_count=nproc,
+                                   workers=workers, max_shards=args.max_shards,
+                                   progress=not args.no_progress)
+    report = {"process": pid, "shards_mine": summary["shards"], "shards_made": summary["to_do"],
+              "trajectories_made": summary["made"], **summary["stats"],
+              "seconds": round(summary["seconds"], 1),
+              "trajectories_per_s": round(summary["made"] / max(summary["seconds"], 1e-9), 3)}
+    print(json.dumps(report), flush=True)
+    if args.max_shards is not None:
+        if gen.missing_shards(config, args.out):
+            print(json.dumps({"stopped_after_shards": args.max_shards, "manifest": False}))
+            return 0
+    log = lambda m: print(m, file=sys.stderr, flush=True)  # noqa: E731
+    if pid != 0:  # stay up until every shard is there (the coordinator outlives the others)
+        try:
+            gen.wait_for_shards(config, args.out, wait_timeout=args.wait_timeout, log=log)
+        except TimeoutError as e:
+            print(f"gen_data: {e}", file=sys.stderr)
+            return 1
         return 0
-    manifest = writer.finalize(len(shards))
+    try:
+        manifest = gen.finalize_dataset(config, args.out, wait_timeout=args.wait_timeout, log=log)
+    except (TimeoutError, ValueError) as e:
+        print(f"gen_data: {e}", file=sys.stderr)
+        return 1
     print(json.dumps({"out": args.out, "num_records": manifest["num_records"],
                       "num_records_per_split": manifest.get("num_records_per_split"),
-                      "seconds": round(time.time() - t0, 1),
-                      "trajectories_per_s": round(made / max(time.time() - t0, 1e-9), 3)}))
+                      **dataset_summary(args.out),
+                      "seconds": round(time.time() - t0, 1)}), flush=True)
     return 0
 
 

@@ -1,0 +1,119 @@
+"""Dataset-generation throughput: JSON lines with the device, the sizes and trajectories/s.
+
+  python -m experiments.bench_gen [--garments-per-category N] [--resolution R] [--batch B]
+                                  [--categories ...] [--variants all|default] [--workers W]
+
+Runs the real generator (`mfjax.folding.generate.generate_dataset`: meshing, folding on
+every local device, metrics, checksummed shards) into a temporary directory and prints one
+JSON line: device kind and count, garments, resolution, batch, trajectories, wall seconds,
+compile seconds (XLA tracing + lowering + backend compile, from `jax.monitoring`; compiles
+block the pipeline, so they are part of the wall time), trajectories/s with and without
+the compile time, where the time went (waiting for meshing, folding, waiting for metrics
+and writing), the estimated time for the paper-size dataset (3376 trajectories) and the
+machine's load average (the CPU box is shared). `--paper` uses MetaFold's 1210 garments.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import sys
+import tempfile
+import time
+
+PAPER_TRAJECTORIES = 3376
+_COMPILE_EVENTS = ("/jax/core/compile/jaxpr_trace_duration",
+                   "/jax/core/compile/jaxpr_to_mlir_module_duration",
+                   "/jax/core/compile/backend_compile_duration")
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(prog="python -m experiments.bench_gen", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--garments-per-category", type=int, default=8)
+    p.add_argument("--paper", action="store_true", help="MetaFold's 666/121/146/277 garments")
+    p.add_argument("--categories", default="no-sleeve,short-sleeve,long-sleeve,pants")
+    p.add_argument("--resolution", type=int, default=2000)
+    p.add_argument("--batch", type=int, default=16)
+    p.add_argument("--variants", choices=("all", "default"), default="all")
+    p.add_argument("--frames", type=int, default=20)
+    p.add_argument("--steps-per-frame", type=int, default=6)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=None,
+                   help="host worker processes (default: as gen_data)")
+    p.add_argument("--keep", default=None, help="write the dataset here instead of a temp dir")
+    p.add_argument("--compile-cache", default=None)
+    return p.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    import jax
+    from jax import monitoring
+
+    if args.compile_cache:
+        jax.config.update("jax_compilation_cache_dir", args.compile_cache)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    compile_s = {"total": 0.0, "backend": 0.0}
+
+    def listener(event, duration, **_):
+        if event in _COMPILE_EVENTS:
+            compile_s["total"] += duration
+            if event.endswith("backend_compile_duration"):
+                compile_s["backend"] += duration
+    monitoring.register_event_duration_secs_listener(listener)
+
+    from mfjax.folding import generate as gen
+    cats = [c.strip() for c in args.categories.split(",") if c.strip()]
+    garments = ({c: gen.PAPER_GARMENTS[c] for c in cats} if args.paper
+                else {c: args.garments_per_category for c in cats})
+    config = gen.GenConfig(garments=garments, resolution=args.resolution, batch=args.batch,
+                           variants=args.variants, seed=args.seed, frames=args.frames,
+                           steps_per_frame=args.steps_per_frame)
+    devices = jax.local_devices()
+    accel = devices[0].platform != "cpu"
+    workers = args.workers if args.workers is not None else (
+        min(15, (os.cpu_count() or 1) - 1) if accel else 0)
+    root = args.keep or tempfile.mkdtemp(prefix="mfjax-bench-gen-")
+    load0 = os.getloadavg()
+    try:
+        t0 = time.time()
+        summary = gen.generate_dataset(config, root, workers=workers, progress=False)
+        manifest = gen.finalize_dataset(config, root, wait_timeout=0)
+        wall = time.time() - t0
+        size = sum(os.path.getsize(os.path.join(d, f)) for d, _, fs in os.walk(root) for f in fs)
+    finally:
+        if not args.keep:
+            shutil.rmtree(root, ignore_errors=True)
+    n = summary["made"]
+    st = summary["stats"]
+    run_s = max(wall - compile_s["total"], 1e-9)
+    rate = n / max(wall, 1e-9)
+    print(json.dumps({
+        "bench": "gen_data",
+        "device_kind": devices[0].device_kind, "platform": devices[0].platform,
+        "num_devices": len(devices), "jax": jax.__version__,
+        "garments": garments, "num_garments": sum(garments.values()),
+        "resolution": args.resolution, "batch": args.batch, "variants": args.variants,
+        "frames_per_stage": args.frames + 1, "steps_per_frame": args.steps_per_frame,
+        "shards": summary["to_do"], "trajectories": n, "records_in_manifest": manifest["num_records"],
+        "success": st["success"], "unstable": st["unstable"],
+        "dropped_nonfinite": st["dropped_nonfinite"], "capacity_retries": st["retries"],
+        "wall_s": round(wall, 2), "compile_s": round(compile_s["total"], 2),
+        "backend_compile_s": round(compile_s["backend"], 2),
+        "trajectories_per_s": round(rate, 3),
+        "trajectories_per_s_excl_compile": round(n / run_s, 3),
+        "timings_s": {k: round(v, 2) for k, v in summary["timings"].items()},
+        "paper_size_estimate_s": round(compile_s["total"] + PAPER_TRAJECTORIES * run_s / max(n, 1), 1),
+        "bytes_on_disk": int(size), "bytes_per_trajectory": int(size / max(n, 1)),
+        "workers": workers, "cpu_count": os.cpu_count(),
+        "load_avg_before": [round(x, 2) for x in load0],
+        "load_avg_after": [round(x, 2) for x in os.getloadavg()],
+    }), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
