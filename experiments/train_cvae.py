@@ -31,11 +31,11 @@ PRESETS = {
                         head_mlp=(128, 128)),
     # Attention across all 2048 points instead of 512 tokens.
     "base-allpoints": CVAEConfig(num_tokens=0),
-    # For tests and CPU smoke runs (N = 256).
-    "tiny": CVAEConfig(num_points=256, lang_dim=16, latent_dim=8, d_model=32, num_heads=2,
-                       enc_layers=1, dec_layers=1, num_tokens=64,
-                       sa_levels=(SALevel(64, 0.2, 8, (16, 32)), SALevel(16, 0.4, 8, (32, 32))),
-                       global_mlp=(32, 64), fp_mlps=((32,), (32,), (32,)), head_mlp=(32,)),
+    # For tests and CPU smoke runs (N = 128).
+    "tiny": CVAEConfig(num_points=128, lang_dim=16, latent_dim=8, d_model=32, num_heads=2,
+                       enc_layers=1, dec_layers=1, num_tokens=32,
+                       sa_levels=(SALevel(32, 0.3, 8, (16, 32)), SALevel(8, 0.6, 8, (32, 32))),
+                       global_mlp=(32, 32), fp_mlps=((32,), (32,), (32,)), head_mlp=(32,)),
 }
 
 
@@ -110,7 +110,7 @@ def export_embeddings(path: str, data: str | None) -> None:
     texts = list(dict.fromkeys(texts))
     enc = default_text_encoder()
     emb = np.asarray(enc.encode(texts), np.float32)
-    np.savez(path, texts=np.asarray(texts), embeddings=emb)
+    np.savez_compressed(path, texts=np.asarray(texts), embeddings=emb)
     print(json.dumps({"wrote": path, "texts": len(texts), "dim": emb.shape[1],
                       "encoder": enc.name}))
 

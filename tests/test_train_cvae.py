@@ -14,19 +14,16 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from experiments.train_cvae import PRESETS, main as train_cvae_main
 from mfjax.dataset import TrajectoryDataset, synthetic_records, write_dataset
-from mfjax.models.pointnet2 import SALevel
-from mfjax.models.trajectory_cvae import CVAEConfig
 from mfjax.training import batch_indices
 from mfjax.training import cvae
 from mfjax.training.checkpoint import CheckpointManager
 
 REPO = Path(__file__).resolve().parents[1]
 
-TINY = CVAEConfig(num_points=128, text_dim=8, lang_dim=16, latent_dim=8, d_model=32,
-                  num_heads=2, enc_layers=1, dec_layers=1, num_tokens=32,
-                  sa_levels=(SALevel(32, 0.3, 8, (16, 32)), SALevel(8, 0.6, 8, (32, 32))),
-                  global_mlp=(32, 32), fp_mlps=((32,), (32,), (32,)), head_mlp=(32,))
+# The script's tiny preset with 8-dimensional text embeddings (BagOfWordsEncoder).
+TINY = dataclasses.replace(PRESETS["tiny"], text_dim=8)
 NO_AUG = dict(start_frame_prob=0.0, occlusion_prob=0.0, rotation_deg=0.0, height_scale=(1.0, 1.0))
 
 
@@ -224,7 +221,7 @@ def test_sharded_training_equals_single_device(subset_root, tmp_path):
 
 def test_evaluate_reports_categories_and_phrasings(data_root):
     params = jax.jit(cvae.init_params, static_argnums=0)(TINY, jax.random.key(0))
-    res = cvae.evaluate(params, TINY, data_root, BagOfWordsEncoder(), batch_size=8)
+    res = cvae.evaluate(params, TINY, data_root, BagOfWordsEncoder())
     ds = TrajectoryDataset(str(data_root), "test")
     assert res["num_records"] == len(ds) > 0
     assert res["by_phrasing"]["seen"]["count"] == len(ds)
@@ -235,3 +232,30 @@ def test_evaluate_reports_categories_and_phrasings(data_root):
     assert abs(res["overall"]["l2_frame20"] - res["still_baseline"]["l2_frame20"]) < 1e-5
     assert abs(res["overall"]["l2_frame10"] - res["still_baseline"]["l2_frame10"]) < 1e-5
     assert res["overall"]["chamfer_final"] > 0
+
+
+def test_script_trains_and_evaluates(subset_root, data_root, full_run, tmp_path):
+    """`python -m experiments.train_cvae` with precomputed embeddings: the same run as
+    FIT gives the same parameters; --eval-only reproduces the evaluation."""
+    from mfjax.language import TASK_IDS, all_phrasings
+    texts = [t for task in TASK_IDS for sp in ("seen", "unseen") for t in all_phrasings(task, sp)]
+    texts = list(dict.fromkeys(texts + TrajectoryDataset(str(data_root), "all").text.tolist()))
+    npz = tmp_path / "emb.npz"
+    np.savez(npz, texts=np.asarray(texts), embeddings=BagOfWordsEncoder().encode(texts))
+    wd = tmp_path / "run"
+    common = ["--data", str(subset_root), "--workdir", str(wd), "--embeddings", str(npz),
+              "--no-progress", "--eval-split", "train"]
+    assert train_cvae_main(common + [
+        "--model", "tiny", "--model-override", '{"text_dim": 8}', "--steps", "300",
+        "--batch-size", "8", "--lr", "5e-3", "--warmup-steps", "10", "--save-every", "100",
+        "--log-every", "10", "--no-augment", "--no-paraphrase"]) == 0
+    from mfjax.models.checkpoint import load_cvae
+    params, cfg = load_cvae(wd / "cvae")
+    assert cfg == TINY
+    _params_equal(params, full_run[1].params)
+    first = json.loads((wd / "eval.json").read_text())
+    assert first["by_phrasing"]["seen"]["l2_frame20"] < 0.5 * first["still_baseline"]["l2_frame20"]
+    assert train_cvae_main(common + ["--eval-only"]) == 0
+    assert json.loads((wd / "eval.json").read_text()) == first
+    cfg_json = json.loads((wd / "config.json").read_text())
+    assert cfg_json["train"]["steps"] == 300 and cfg_json["text_encoder"].startswith("table:")
