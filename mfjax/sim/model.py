@@ -137,7 +137,7 @@ def build_model(vertices, faces, params: SimParams | None = None, *,
                 edge_capacity: int | None = None, face_capacity: int | None = None,
                 cell_capacity: int | None = None, neighbour_capacity: int | None = None,
                 capacity_factor: float = 1.25, min_cell_capacity: int = 8,
-                min_neighbour_capacity: int = 16) -> ClothModel:
+                min_neighbour_capacity: int = 16, as_numpy: bool = False) -> ClothModel:
   """Builds a `ClothModel` from a triangle mesh (host side, NumPy).
 
   Args:
@@ -149,6 +149,7 @@ def build_model(vertices, faces, params: SimParams | None = None, *,
       measured on the rest mesh x `capacity_factor` (jax-md style), at least the min_*
       floors (a flat rest mesh under-counts the layers of a fold). A fold that needs more
       sets an overflow bit: see `driver.rollout_with_retry`.
+    as_numpy: keep NumPy leaves (for stacking many models cheaply on the host).
   Returns:
     ClothModel (unbatched).
   Raises:
@@ -225,18 +226,19 @@ def build_model(vertices, faces, params: SimParams | None = None, *,
   nbr_cap = int(neighbour_capacity) if neighbour_capacity else max(
       int(min_neighbour_capacity), int(np.ceil(occ_nbr * capacity_factor)))
 
-  f32 = lambda a: jnp.asarray(a, jnp.float32)
-  return ClothModel(
-      rest_positions=f32(pos), inv_mass=f32(inv_mass), vertex_mask=jnp.asarray(vertex_mask),
-      num_vertices=jnp.asarray(nv, jnp.int32),
-      edge_nbr=jnp.asarray(edge_nbr), edge_rest=f32(edge_rest), edge_mask=jnp.asarray(edge_mask),
-      bend_nbr=jnp.asarray(bend_nbr), bend_rest=f32(bend_rest), bend_mask=jnp.asarray(bend_mask),
-      exclude_nbr=jnp.asarray(exclude_nbr),
-      edges=jnp.asarray(edges_p), edge_list_mask=jnp.asarray(np.arange(ecap) < len(edges)),
-      tri_nbr=jnp.asarray(tri_nbr), tri_len=f32(tri_len), tri_mask=jnp.asarray(tri_mask),
-      faces=jnp.asarray(faces_p), face_mask=jnp.asarray(np.arange(fcap) < len(f)),
-      params=jax.tree.map(f32, params),
+  f32 = lambda a: np.asarray(a, np.float32)
+  model = ClothModel(
+      rest_positions=f32(pos), inv_mass=f32(inv_mass), vertex_mask=vertex_mask,
+      num_vertices=np.asarray(nv, np.int32),
+      edge_nbr=edge_nbr, edge_rest=f32(edge_rest), edge_mask=edge_mask,
+      bend_nbr=bend_nbr, bend_rest=f32(bend_rest), bend_mask=bend_mask,
+      exclude_nbr=exclude_nbr,
+      edges=edges_p, edge_list_mask=np.arange(ecap) < len(edges),
+      tri_nbr=tri_nbr, tri_len=f32(tri_len), tri_mask=tri_mask,
+      faces=faces_p, face_mask=np.arange(fcap) < len(f),
+      params=jax.tree.map(lambda a: np.asarray(a, np.float32), params),
       cell_capacity=cell_cap, neighbour_capacity=nbr_cap, hash_size=hash_size)
+  return model if as_numpy else jax.tree.map(jnp.asarray, model)
 
 
 def _mesh_of(item):
@@ -260,7 +262,8 @@ def build_batch(meshes: Sequence, params: SimParams | None = None, *,
   params = params or SimParams()
   singles = [build_model(*_mesh_of(m), params, capacity_factor=capacity_factor,
                          min_cell_capacity=min_cell_capacity,
-                         min_neighbour_capacity=min_neighbour_capacity) for m in meshes]
+                         min_neighbour_capacity=min_neighbour_capacity, as_numpy=True)
+             for m in meshes]
   caps = dict(
       vertex_capacity=max(m.rest_positions.shape[0] for m in singles),
       edge_valence=max(m.edge_nbr.shape[1] for m in singles),
@@ -272,17 +275,17 @@ def build_batch(meshes: Sequence, params: SimParams | None = None, *,
       cell_capacity=max(m.cell_capacity for m in singles),
       neighbour_capacity=max(m.neighbour_capacity for m in singles))
   caps.update({k: v for k, v in capacities.items() if v is not None})
-  padded = [build_model(*_mesh_of(m), params, **caps) for m in meshes]
-  model = stack_models(padded)
+  padded = [build_model(*_mesh_of(m), params, as_numpy=True, **caps) for m in meshes]
+  model = jax.tree.map(jnp.asarray, stack_models(padded, xp=np))
   return model, np.asarray(model.vertex_mask)
 
 
-def stack_models(models: Sequence[ClothModel]) -> ClothModel:
+def stack_models(models: Sequence[ClothModel], xp=jnp) -> ClothModel:
   """Stacks models of identical capacities along a new leading batch axis."""
   statics = {(m.cell_capacity, m.neighbour_capacity, m.hash_size) for m in models}
   if len(statics) != 1:
     raise ValueError(f"stack_models: models differ in static capacities {statics}")
-  return jax.tree.map(lambda *xs: jnp.stack(xs), *models)
+  return jax.tree.map(lambda *xs: xp.stack(xs), *models)
 
 
 def with_capacity(model: ClothModel, *, cell_capacity: int | None = None,

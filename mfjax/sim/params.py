@@ -67,7 +67,7 @@ class SimParams:
   table_height: float = 0.0
   friction_static: float = 0.6
   friction_kinetic: float = 0.5
-  collision_distance: float = 0.01
+  collision_distance: float = 0.012
   collision_skin: float = 0.006
   self_friction: float = 0.4
   grasp_radius: float = 0.02
