@@ -1,5 +1,6 @@
 """The contact CVAE: ensemble vs separate calls, targets, checkpoints, training resume."""
 
+import dataclasses
 import json
 
 import jax
@@ -35,6 +36,11 @@ def test_ensemble_equals_separate_calls(setup):
     ref_heat = np.stack([np.asarray(r[0]) for r in ref])
     ref_dir = np.stack([np.asarray(r[1]) for r in ref])
     assert heat.shape == (160, N) and d.shape == (160, N, 3)
+    # Unchunked (one vmap over all 160 latents, the accelerator path) agrees too.
+    cfg_one = dataclasses.replace(cfg, ensemble_chunk=160)
+    heat1, d1 = jax.jit(lambda pr, i, k: cc.ensemble(pr, cfg_one, i, k))(params, inputs, keys)
+    np.testing.assert_allclose(np.asarray(heat1), np.asarray(heat), atol=2e-6)
+    np.testing.assert_allclose(np.asarray(d1), np.asarray(d), atol=2e-5)
     np.testing.assert_allclose(np.asarray(heat), ref_heat, atol=2e-6)
     np.testing.assert_allclose(np.asarray(d), ref_dir, atol=2e-5)
     # The samples differ (the latent matters) ...

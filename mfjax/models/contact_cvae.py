@@ -59,7 +59,9 @@ class ContactConfig:
     encoder_mlp: tuple[int, ...] = (128, 128)
     decoder_hidden: int = 128     # width of the separable first layer
     decoder_hidden2: int = 0      # optional per-(sample, point) hidden layer (0 = none)
-    ensemble_chunk: int = 16      # samples per vmapped chunk (keeps [chunk, N, H] in cache)
+    # Samples per vmapped chunk of the ensemble decoder; 0 = auto: 16 on the CPU (keeps
+    # the [chunk, N, H] activations in cache), all samples at once on accelerators.
+    ensemble_chunk: int = 0
     normal_k: int = 16
     heat_sigma: float = 0.08      # normalised units
     heat_weight: float = 10.0
@@ -77,8 +79,8 @@ class ContactConfig:
                 f"feature_dim ({self.feature_dim})")
         if len(self.fp_mlps) != len(self.sa_levels) + 1:
             raise ValueError("ContactConfig: fp_mlps needs len(sa_levels) + 1 entries")
-        if self.ensemble_chunk < 1:
-            raise ValueError(f"ContactConfig.ensemble_chunk must be >= 1, got {self.ensemble_chunk}")
+        if self.ensemble_chunk < 0:
+            raise ValueError(f"ContactConfig.ensemble_chunk must be >= 0, got {self.ensemble_chunk}")
         if self.heat_sigma <= 0:
             raise ValueError(f"ContactConfig.heat_sigma must be > 0, got {self.heat_sigma}")
 
@@ -247,7 +249,10 @@ class ContactCVAE(nn.Module):
         self.dec_a = nn.Dense(cfg.decoder_hidden, use_bias=True)
         self.dec_b = nn.Dense(cfg.decoder_hidden, use_bias=False)
         self.dec_h = nn.Dense(cfg.decoder_hidden2) if cfg.decoder_hidden2 > 0 else None
-        self.dec_out = nn.Dense(4)
+        # Heat logit bias -4 (sigmoid 0.018, about the mean target): training starts from
+        # "no contact anywhere" instead of 0.5 everywhere.
+        self.dec_out = nn.Dense(4, bias_init=lambda k, shape, dtype=jnp.float32:
+                                jnp.zeros(shape, dtype).at[0].set(-4.0))
 
     def condition(self, inputs: ContactInputs, key: jax.Array) -> jax.Array:
         return self.backbone(inputs.xyz, inputs.features, key)
@@ -327,7 +332,8 @@ def ensemble(params: Any, config: ContactConfig, inputs: ContactInputs, keys: ja
     bz = model.apply(v, z, method=ContactCVAE.latent_part)  # [S, H]
     decode = jax.vmap(lambda b: model.apply(v, af, b, method=ContactCVAE.head))
     s = bz.shape[0]
-    c = min(config.ensemble_chunk, s)
+    chunk = config.ensemble_chunk or (16 if jax.default_backend() == "cpu" else s)
+    c = min(chunk, s)
     if s % c:
         c = 1 if s < 2 else max(d for d in range(1, c + 1) if s % d == 0)
     if c == s:
