@@ -20,6 +20,7 @@ import numpy as np
 from mfjax import metrics, sim
 from mfjax.control.closed_loop import LoopConfig, Planner, fold_closed_loop
 from mfjax.folding import fold_sequence_host, num_grippers, split_task_id
+from mfjax.folding.program import SEPARATE_ITERATIONS
 
 CHECKPOINT_DIR = Path(__file__).resolve().parents[2] / "data" / "checkpoints"
 
@@ -96,7 +97,8 @@ def run_closed_loop(planner: Planner, garments: Sequence, stages: StagePlan, see
     [B, T, V_cap, 3], `trace` (LoopTrace, batched), `error_bits` [B].
     """
     model, _ = sim.build_batch(list(garments), sim_params or sim.SimParams())
-    state = jax.vmap(sim.init)(model)
+    # Push apart pairs closer than the collision distance first, so the layers do not pop.
+    state = jax.jit(jax.vmap(lambda m: sim.init(m, separate_iterations=SEPARATE_ITERATIONS)))(model)
     n = planner.cvae_config.num_points
     ids = np.stack([observation_ids(g.num_vertices, n, seed + i) for i, g in enumerate(garments)])
     # Garment i's key depends on (seed, i) only, so a garment folds the same alone or in a batch.

@@ -19,6 +19,7 @@ from mfjax import sim
 from mfjax.folding.plans import FoldPlan, FoldTiming, plan_stage, stage_controls
 
 GRASP_CAPACITY = 32  # vertex ids recorded per gripper (padded with -1)
+SEPARATE_ITERATIONS = 30  # collision projections at init (see `sim.init`)
 
 
 @struct.dataclass
@@ -148,7 +149,8 @@ def fold_sequence_host(garments, sides, params: sim.SimParams | None = None,
         raise ValueError("fold_sequence_host: all garments of one batch must share a category")
     params = params or sim.SimParams()
     model, _ = sim.build_batch(garments, params)
-    state = jax.vmap(sim.init)(model)
+    # Push apart pairs closer than the collision distance first, so the layers do not pop.
+    state = jax.jit(jax.vmap(lambda m: sim.init(m, separate_iterations=SEPARATE_ITERATIONS)))(model)
     kps = keypoint_arrays(garments)
     model, state, kps = shard_batch((model, state, kps))
     results = []
