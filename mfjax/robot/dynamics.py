@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 from mujoco import mjx
 
-from mfjax.robot.arm import NUM_JOINTS, Arm, Mount
+from mfjax.robot.arm import NUM_JOINTS, Arm, Mount, fingertip
 
 
 def init_data(arm: Arm, q: jax.Array) -> mjx.Data:
@@ -42,7 +42,8 @@ def track_joint_path(arm: Arm, mount: Mount, data: mjx.Data, q_path: jax.Array,
             return mjx.step(arm.model, dd.replace(ctrl=ctrl)), None
 
         d, _ = jax.lax.scan(per_step, d, jnp.arange(n, dtype=jnp.float32))
-        tip = mount.to_table(d.site_xpos[arm.fingertip_site])
+        # d.site_xpos is from the start of the last step; the tip at the new qpos:
+        tip = fingertip(arm, mount, d.qpos[:NUM_JOINTS])
         return d, (d.qpos[:NUM_JOINTS], tip)
 
     data, (q, tip) = jax.lax.scan(per_waypoint, data, jnp.arange(q_path.shape[0]))

@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from mfjax.robot import capsules as caps
+from mfjax.robot.capsules import table_clearance
 from mfjax.robot.arm import Arm, Mount, clip_to_limits, fingertip_pose
 
 DOWN = (0.0, 0.0, -1.0)
@@ -64,7 +64,8 @@ def solve_ik(arm: Arm, mount: Mount, target: jax.Array, q_init: jax.Array | None
       q_init: float32 [6] start (default `arm.home`); warm-start along a path.
       iterations: static number of damped least-squares steps.
       damping: the DLS damping (m); larger is steadier near singularities, slower.
-      orient_weight: gain of the secondary tool-down task (0 disables it).
+      orient_weight: gain of the secondary tool-down task (0 disables it); it acts in
+        the first 2/3 of the iterations, the rest refine the position alone.
       max_step: rad, largest joint change per iteration (trust region).
       tol: m, a target is reachable if the residual ends below it.
       table_height, table_margin: a solution collides if a table capsule comes closer
@@ -77,13 +78,19 @@ def solve_ik(arm: Arm, mount: Mount, target: jax.Array, q_init: jax.Array | None
     target = jnp.asarray(target, jnp.float32)
     down = jnp.asarray(DOWN, jnp.float32)
 
-    def body(_, q):
+    # The tool-down task runs in the first 2/3 of the iterations only: near the edge of
+    # the workspace (and at joint limits, where the step is clipped) the damped null-space
+    # projection leaks into the position, and the last iterations remove that leak.
+    n_orient = (2 * iterations) // 3
+
+    def body(i, q):
         p, axis, jp, ja = _pose_and_jacobians(arm, mount, q)
+        w_o = jnp.where(i < n_orient, orient_weight, 0.0)
         dq1, pinv = _damped_pinv_step(jp, target - p, damping)
         null = jnp.eye(q.shape[0], dtype=q.dtype) - pinv @ jp
         ja_n = ja @ null
-        dq2, _ = _damped_pinv_step(ja_n, orient_weight * (down - axis) - ja @ dq1, 0.1)
-        dq = dq1 + null @ dq2
+        dq2, _ = _damped_pinv_step(ja_n, w_o * (down - axis) - ja @ dq1, 0.1)
+        dq = dq1 + jnp.where(i < n_orient, 1.0, 0.0) * (null @ dq2)
         n = jnp.linalg.norm(dq)
         dq = dq * jnp.minimum(1.0, max_step / jnp.maximum(n, 1e-12))
         return clip_to_limits(arm, q + dq)
@@ -91,7 +98,7 @@ def solve_ik(arm: Arm, mount: Mount, target: jax.Array, q_init: jax.Array | None
     q = jax.lax.fori_loop(0, iterations, body, q0)
     pos, _ = fingertip_pose(arm, mount, q)
     res = jnp.linalg.norm(target - pos)
-    clear = caps.table_clearance(arm, mount, q, table_height)
+    clear = table_clearance(arm, mount, q, table_height)
     return IKResult(q=q, position=pos, residual=res, reachable=res < tol,
                     collides=clear < table_margin, clearance=clear)
 

@@ -44,7 +44,8 @@ class JointPath:
 
 def plan_joint_path(arm: Arm, mount: Mount, waypoints: jax.Array, q_start: jax.Array,
                     dt: float, *, iterations: int = 12, tol: float = 2e-3,
-                    table_margin: float = 0.0, speed_scale: float = 1.0) -> JointPath:
+                    table_margin: float = 0.0, speed_scale: float = 1.0,
+                    orient_weight: float = 0.0) -> JointPath:
     """Joint path of one arm through fingertip waypoints [k, 3] (table frame).
 
     Args:
@@ -56,6 +57,9 @@ def plan_joint_path(arm: Arm, mount: Mount, waypoints: jax.Array, q_start: jax.A
       tol: m, reachability tolerance.
       table_margin: m, clearance the links must keep from the table.
       speed_scale: fraction of the published joint speed limit to use.
+      orient_weight: the IK's tool-down pull along the path; 0 (default) keeps the
+        orientation the arm has (the smallest joint motion), the approach already
+        pointed the tool down (`reach_start`).
     Returns:
       JointPath.
     """
@@ -66,7 +70,7 @@ def plan_joint_path(arm: Arm, mount: Mount, waypoints: jax.Array, q_start: jax.A
 
     def one(q_prev, target):
         sol = ik.solve_ik(arm, mount, target, q_prev, iterations=iterations, tol=tol,
-                          table_margin=table_margin)
+                          table_margin=table_margin, orient_weight=orient_weight)
         dq = jnp.where(sol.collides, 0.0, sol.q - q_prev)
         dq_c = jnp.clip(dq, -max_dq, max_dq)
         q = q_prev + dq_c
