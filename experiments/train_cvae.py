@@ -72,6 +72,9 @@ def parse_args(argv=None):
     p.add_argument("--eval-max-records", type=int)
     p.add_argument("--export-dtype", default="float32", choices=["float32", "bfloat16"])
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--max-minutes", type=float,
+                   help="stop (checkpoint, export, evaluate) after this much training time; "
+                        "running the command again resumes")
     return p.parse_args(argv)
 
 
@@ -132,7 +135,8 @@ def main(argv=None) -> int:
     else:
         mc = model_config(args)
         state = cvae.train(args.data, workdir, mc, train_config(args), encoder=encoder,
-                           progress=not args.no_progress)
+                           progress=not args.no_progress,
+                           max_seconds=None if args.max_minutes is None else 60 * args.max_minutes)
         params = state.params
         if args.export_dtype != "float32":
             model_ckpt.save_params(workdir / f"cvae_{args.export_dtype}", params, mc,

@@ -259,3 +259,13 @@ def test_script_trains_and_evaluates(subset_root, data_root, full_run, tmp_path)
     assert json.loads((wd / "eval.json").read_text()) == first
     cfg_json = json.loads((wd / "config.json").read_text())
     assert cfg_json["train"]["steps"] == 300 and cfg_json["text_encoder"].startswith("table:")
+
+
+def test_time_limit_stops_with_a_checkpoint(subset_root, full_run, tmp_path):
+    st = cvae.train(subset_root, tmp_path / "t", TINY, FIT, encoder=BagOfWordsEncoder(),
+                    progress=False, max_seconds=0.0)
+    assert int(st.step) == 1
+    assert CheckpointManager(tmp_path / "t").latest_step() == 1
+    assert (tmp_path / "t" / "cvae.safetensors").is_file()
+    log = [json.loads(l) for l in (tmp_path / "t" / "metrics.jsonl").read_text().splitlines()]
+    assert log[-1]["event"] == "stopped" and log[-1]["step"] == 1

@@ -369,11 +369,14 @@ def load_split(root: str | Path, split: str):
 def train(data_root: str | Path, workdir: str | Path, model_config: CVAEConfig,
           tc: TrainConfig, encoder=None, devices: Sequence[jax.Device] | None = None,
           progress: bool = True, on_step: Callable[[int, dict], None] | None = None,
-          extra_config: dict[str, Any] | None = None) -> TrainState:
+          extra_config: dict[str, Any] | None = None,
+          max_seconds: float | None = None) -> TrainState:
     """Trains (or resumes) a CVAE run in `workdir` on the train split of `data_root`.
 
     `encoder.encode(texts) -> [U, D]` embeds the instructions (default MiniLM).
     `on_step(step, metrics)` is called after every step (step = steps done).
+    `max_seconds`: stop early (checkpoint + export at the step reached) once this much
+    wall time has passed since the start of the loop; a later call resumes from there.
     Writes workdir/config.json, workdir/checkpoints/, workdir/metrics.jsonl and at the
     end workdir/cvae.safetensors + cvae.json (the exportable parameters).
     """
@@ -406,6 +409,7 @@ def train(data_root: str | Path, workdir: str | Path, model_config: CVAEConfig,
                        "load_s": load_s})
     bar = Progress(start, tc.steps, "train_cvae", enable=progress)
     t_log, n_log = time.perf_counter(), 0
+    t_start = t_log
     try:
         for step in range(start, tc.steps):
             state, terms = trainer.step(state, step)
@@ -422,9 +426,14 @@ def train(data_root: str | Path, workdir: str | Path, model_config: CVAEConfig,
                     raise FloatingPointError(f"loss is {vals['loss']} at step {done}")
                 bar.update(0, loss=vals["loss"], mse=vals["mse"])
             bar.update(1)
-            ckpt.maybe_save(done, state, force=(done == tc.steps))
+            out_of_time = max_seconds is not None and time.perf_counter() - t_start > max_seconds
+            ckpt.maybe_save(done, state, force=(done == tc.steps) or out_of_time)
             if on_step is not None:
                 on_step(done, terms)
+            if out_of_time:
+                metrics.write({"step": done, "event": "stopped", "reason": "max_seconds",
+                               "max_seconds": max_seconds})
+                break
     finally:
         bar.close()
         ckpt.wait()
