@@ -120,13 +120,15 @@ def test_oracle_bottom_up_fold_halves_the_garment(folded_tank):
     assert np.all(np.isfinite(final))
     ratio = metrics.area_ratio(g.vertices, final)
     assert 0.35 < ratio < 0.7, ratio
-    # The moved (lower) half ends on top of the upper half where they overlap.
+    # The moved (lower) half ends on top of the half it was folded onto.
     y0 = g.vertices[:, 1]
-    lo, hi = y0 < np.quantile(y0, 0.25), (y0 > np.quantile(y0, 0.5)) & (y0 < np.quantile(y0, 0.75))
-    assert final[lo, 2].mean() > final[hi, 2].mean()
+    fold_y = float(res.plan.grasp_points[0, 0, 1] + res.plan.targets[0, 0, 1]) / 2
+    moved, stay = y0 < fold_y - 0.03, y0 > fold_y + 0.03
+    assert final[moved, 2].mean() > final[stay, 2].mean() + 0.003
     # Record shapes: 21 frames, frame 0 = the initial state; grasp paths start at the grasp.
     assert res.frames.shape[1] == FoldTiming().frames + 1
-    np.testing.assert_allclose(res.frames[0, 0, : g.num_vertices], g.vertices, atol=1e-6)
+    # (up to the few millimetres the layer separation at init moves them)
+    np.testing.assert_allclose(res.frames[0, 0, : g.num_vertices], g.vertices, atol=0.01)
     np.testing.assert_allclose(res.grasp_paths[0, :, 0], res.plan.grasp_points[0], atol=1e-6)
     ids = res.grasp_vertex_ids[0]
     assert (ids[0] >= 0).sum() >= 1 and (ids[1] >= 0).sum() >= 1
