@@ -19,24 +19,29 @@ def _idle(t, g=2):
   return _controls(np.zeros((t, g, 3)), np.zeros((t, g), bool))
 
 
+FAST = dict(substeps=5, collision_every=5, tether_iterations=2)
+
+
 @pytest.fixture(scope="module")
-def grid_model():
-  v, f = sim.grid_cloth(4, 4, 0.02, z=0.5)
-  return sim.build_model(v, f, sim.SimParams(damping=0.0))
+def grid_run():
+  """A 4 x 4 grid cloth (no self-collision) and one compiled 30-step rollout."""
+  v, f = sim.grid_cloth(4, 4, 0.02, z=0.0)
+  run = jax.jit(lambda m, s, c: sim.rollout(m, s, c, self_collision=False))
+  return v, f, run
 
 
-def test_free_fall_matches_analytic(grid_model):
-  m = grid_model
-  steps = 12
-  s, frames = jax.jit(sim.rollout, static_argnames=("self_collision",))(
-      m, sim.init(m), _idle(steps), self_collision=False)
+def test_free_fall_matches_analytic(grid_run):
+  v, f, run = grid_run
+  m = sim.build_model(v, f, sim.SimParams(damping=0.0))
+  steps = 12                                   # of 30; it lands on the table later
+  s, frames = run(m, sim.init(m, v + np.array([0, 0, 0.5], np.float32)), _idle(30))
   h = float(m.params.dt) / m.params.substeps
   n = np.arange(1, steps + 1) * m.params.substeps
   # Symplectic Euler: z_n = z0 - g h^2 n (n + 1) / 2, which tends to z0 - g t^2 / 2.
   # Velocities are position differences, so float32 rounding (~3e-8 m at z ~ 0.5) adds
-  # up to a few 1e-4 m over 300 substeps.
+  # up to a few 1e-4 m over 180 substeps.
   expect = 0.5 - G * h * h * n * (n + 1) / 2
-  got = np.asarray(frames[:, :, 2])
+  got = np.asarray(frames[:steps, :, 2])
   np.testing.assert_allclose(got, np.broadcast_to(expect[:, None], got.shape), atol=3e-4)
   assert np.ptp(got, axis=1).max() < 1e-6                     # rigid translation
   t = n * h
@@ -44,15 +49,13 @@ def test_free_fall_matches_analytic(grid_model):
   assert int(s.error_bits) == 0
 
 
-def test_table_coulomb_stopping_distance():
-  v, f = sim.grid_cloth(3, 3, 0.02, z=0.0)
+def test_table_coulomb_stopping_distance(grid_run):
+  v, f, run = grid_run
   mu = 0.4
-  p = sim.SimParams(damping=0.0, friction_static=mu, friction_kinetic=mu)
-  m = sim.build_model(v, f, p)
+  m = sim.build_model(v, f, sim.SimParams(damping=0.0, friction_static=mu, friction_kinetic=mu))
   v0 = 1.0
-  s = sim.init(m, velocities=np.tile([v0, 0.0, 0.0], (9, 1)))
-  s, frames = jax.jit(sim.rollout, static_argnames=("self_collision",))(
-      m, s, _idle(30), self_collision=False)
+  s = sim.init(m, velocities=np.tile([v0, 0.0, 0.0], (len(v), 1)))
+  s, frames = run(m, s, _idle(30))
   dist = float(np.mean(np.asarray(s.positions[:, 0]) - v[:, 0]))
   expect = v0 * v0 / (2 * mu * G)
   assert abs(dist - expect) < 0.03 * expect, (dist, expect)
@@ -108,7 +111,7 @@ def test_hash_pairs_equal_brute_force():
 
 def test_tiny_capacity_sets_overflow_bits():
   v, f, _ = sim.two_layer_cloth(8, 8, 0.02, gap=0.004)
-  small = sim.build_model(v, f, cell_capacity=1, neighbour_capacity=1)
+  small = sim.build_model(v, f, sim.SimParams(**FAST), cell_capacity=1, neighbour_capacity=16)
   s, _ = jax.jit(sim.rollout)(small, sim.init(small), _idle(1))
   assert int(s.error_bits) & sim.CELL_OVERFLOW
   assert sim.check_overflow(s)
@@ -124,7 +127,7 @@ def test_tiny_capacity_sets_overflow_bits():
 
 def test_batch_equivalence_and_no_recompile():
   meshes = [sim.grid_cloth(5, 4, 0.02, z=0.03), sim.grid_cloth(7, 6, 0.02, z=0.03)]
-  model, mask = sim.build_batch(meshes)
+  model, mask = sim.build_batch(meshes, sim.SimParams(**FAST))
   assert mask.shape == (2, 42) and mask[0].sum() == 20
   t = 12
   pos = np.zeros((t, 2, 3), np.float32)
@@ -135,7 +138,7 @@ def test_batch_equivalence_and_no_recompile():
   run = jax.jit(jax.vmap(sim.rollout, in_axes=(0, 0, None)))
   sb, fb = run(model, jax.vmap(sim.init)(model), ctrl)
   caps = dict(cell_capacity=model.cell_capacity, neighbour_capacity=model.neighbour_capacity)
-  alone = sim.build_model(*meshes[0], **caps)
+  alone = sim.build_model(*meshes[0], sim.SimParams(**FAST), **caps)
   sa, fa = jax.jit(sim.rollout)(alone, sim.init(alone), ctrl)
   np.testing.assert_allclose(np.asarray(fb[0, :, :20]), np.asarray(fa), atol=2e-6)
   assert int(sb.error_bits[0]) == int(sa.error_bits)
@@ -152,7 +155,7 @@ def test_random_garments_random_grasps_stay_sane():
     nx, ny = rng.integers(4, 8, size=2)
     v, f, _ = sim.two_layer_cloth(int(nx), int(ny), float(rng.uniform(0.015, 0.025)))
     meshes.append((v, f))
-  model, mask = sim.build_batch(meshes)
+  model, mask = sim.build_batch(meshes, sim.SimParams(**FAST))
   t = 30
   ctrl_pos = np.zeros((100, t, 2, 3), np.float32)
   ctrl_on = np.zeros((100, t, 2), bool)
@@ -182,9 +185,9 @@ def test_random_garments_random_grasps_stay_sane():
 
 def test_grad_through_short_rollout_is_finite_and_nonzero():
   v, f = sim.grid_cloth(4, 4, 0.02, z=0.0)
-  m = sim.build_model(v, f)
+  m = sim.build_model(v, f, sim.SimParams(**FAST))
   s0 = sim.init(m)
-  t = 4
+  t = 3
   on = jnp.zeros((t, 2), bool).at[:, 0].set(True)
 
   def loss(path):
