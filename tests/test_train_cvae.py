@@ -82,6 +82,7 @@ def test_augment_properties():
         out = np.asarray(cvae.augment(traj, jax.random.key(10 + k), tc))
         src = [int(np.nonzero((flat == o).all(1))[0][0]) for o in out.transpose(1, 0, 2).reshape(64, -1)]
         changed += sum(i != j for i, j in enumerate(src))
+        assert all(src[j] == j for j in src)  # donors are visible points (kept in place)
     assert changed > 0
 
 

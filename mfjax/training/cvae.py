@@ -112,8 +112,13 @@ def augment(traj: jax.Array, key: jax.Array, tc: TrainConfig) -> jax.Array:
         occluded = jnp.linalg.norm(p0 - centre, axis=-1) < radius
         occluded = occluded & (jax.random.uniform(k_o) < tc.occlusion_prob)
         occluded = occluded & (jnp.sum(~occluded) > 0)
-        logits = jnp.where(occluded, -jnp.inf, 0.0)
-        donors = jax.random.categorical(k_ov, logits, shape=(n,))
+        # Uniform donors among the visible points: the r-th visible point is where their
+        # running count first exceeds r (no [N, N] categorical draw).
+        visible = ~occluded
+        num_visible = jnp.sum(visible)
+        rank = jnp.minimum((jax.random.uniform(k_ov, (n,)) * num_visible).astype(jnp.int32),
+                           num_visible - 1)
+        donors = jnp.searchsorted(jnp.cumsum(visible, dtype=jnp.int32), rank + 1, side="left")
         traj = traj[:, jnp.where(occluded, donors, jnp.arange(n))]
     # Rotation about the vertical axis through the frame-0 centroid.
     if tc.rotation_deg > 0:
