@@ -1,0 +1,48 @@
+"""The simulated observation: render the garment, add depth noise, back-project the
+garment pixels, sample a fixed-size partial point cloud. Pure JAX, static shapes: jit it
+and vmap it over garments (the closed loop's `--observe camera`)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from mfjax.perception.camera import Camera, backproject
+from mfjax.perception.raster import add_depth_noise, render_depth
+
+
+def sample_masked_points(key: jax.Array, points: jax.Array, mask: jax.Array, num_points: int):
+    """num_points [N, 3] drawn uniformly without replacement from points [H, W, 3] where
+    mask [H, W]; with fewer masked pixels than N, they repeat (cycled).
+
+    Returns (points float32 [N, 3], count int32 [], the number of masked pixels)."""
+    flat = points.reshape(-1, 3)
+    m = mask.reshape(-1)
+    count = jnp.sum(m.astype(jnp.int32))
+    score = jnp.where(m, jax.random.gumbel(key, m.shape), -jnp.inf)
+    _, order = jax.lax.top_k(score, num_points)
+    idx = order[jnp.arange(num_points) % jnp.maximum(jnp.minimum(count, num_points), 1)]
+    return flat[idx], count
+
+
+def observe(cam: Camera, vertices: jax.Array, faces: jax.Array, key: jax.Array, *,
+            num_points: int = 2048, noise: bool = True, tile: int = 16,
+            face_mask: jax.Array | None = None, table_height: float = 0.0):
+    """Partial point cloud of what the camera sees of the garment.
+
+    Args:
+      cam: Camera (e.g. `d435()`).
+      vertices: float32 [V, 3]; faces: int32 [F, 3] (face_mask bool [F] for padding).
+      key: PRNG key (noise and sampling).
+    Returns:
+      (points float32 [num_points, 3] table frame, count int32 [] garment pixels seen,
+       overflow bool [] a triangle exceeded the raster tile).
+    """
+    k_noise, k_pick = jax.random.split(key)
+    depth, mask, overflow = render_depth(cam, vertices, faces, face_mask, tile=tile,
+                                         table_height=table_height)
+    if noise:
+        depth = add_depth_noise(k_noise, depth)
+    pts = backproject(cam, depth)
+    points, count = sample_masked_points(k_pick, pts, mask, num_points)
+    return points, count, overflow
