@@ -99,9 +99,9 @@ def test_hash_pairs_equal_brute_force():
   m = sim.build_model(v, f, cell_capacity=32, neighbour_capacity=48)
   x = v + rng.normal(0, 0.006, v.shape).astype(np.float32)   # crumpled
   cutoff = 0.018
-  nbr, mask, cov, nov, mc, mn = jax.jit(collision.build_neighbours, static_argnums=(4, 5, 6))(
+  nbr, mask, cov, nov, mc, mn = jax.jit(collision.build_neighbours, static_argnums=(4, 5))(
       jnp.asarray(x), m.vertex_mask, m.exclude_nbr, cutoff, m.cell_capacity,
-      m.neighbour_capacity, m.hash_size)
+      m.neighbour_capacity)
   assert not bool(cov) and not bool(nov)
   got = {(i, int(j)) for i in range(len(x)) for j, ok in zip(np.asarray(nbr[i]), np.asarray(mask[i])) if ok}
   want = _brute_pairs(x, cutoff, np.asarray(m.exclude_nbr))
@@ -117,7 +117,7 @@ def test_tiny_capacity_sets_overflow_bits():
   assert sim.check_overflow(s)
   roomy = sim.build_model(v, f, cell_capacity=64, neighbour_capacity=2)
   *_, cov, nov, mc, mn = collision.build_neighbours(
-      roomy.rest_positions, roomy.vertex_mask, roomy.exclude_nbr, 0.03, 64, 2, roomy.hash_size)
+      roomy.rest_positions, roomy.vertex_mask, roomy.exclude_nbr, 0.03, 64, 2)
   assert not bool(cov) and bool(nov) and int(mn) > 2
   # The host driver reallocates and redoes the chunk until no overflow remains.
   s2, frames, grown = sim.rollout_with_retry(small, sim.init(small), _idle(4), chunk_steps=2)

@@ -1,12 +1,13 @@
-"""Self-collision: a sort-based spatial hash with fixed capacities, and vertex-vertex
-repulsion with Coulomb friction between touching layers.
+"""Self-collision: a sorted cell list with fixed capacities, and vertex-vertex repulsion
+with Coulomb friction between touching layers.
 
 The neighbour list (the jax-md pattern) holds, for every vertex, up to `K` other vertices
 within `cutoff = collision_distance + collision_skin`; it is rebuilt under jit every
 `collision_every` substeps. Cells are cubes of side `cutoff`, so all partners of a vertex
-lie in its 27 surrounding cells; cells are hashed into `hash_size` buckets of at most
-`cell_capacity` vertices. A bucket or a list that would need more room sets an overflow
-flag (never a silent truncation); the host reallocates and redoes the chunk.
+lie in its 27 surrounding cells: 9 rows of 3 cells that are contiguous in the vertices'
+sorted cell-key order, each read with at most `cell_capacity` slots. A row or a list that
+would need more room sets an overflow flag (never a silent truncation); the host
+reallocates and redoes the chunk.
 
 Pairs whose geodesic rest distance is below the collision distance are never pushed apart:
 they are the edge-ring neighbours (`exclusion_lists`), kept in shape by the stretch and
@@ -24,11 +25,11 @@ import numpy as np
 
 from mfjax.sim.stretch import safe_norm
 
-_OFFSETS = np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)],
-                    np.int32)
 _COORD_BITS = 10
 _COORD_HALF = 1 << (_COORD_BITS - 1)
-_PRIMES = (73856093, 19349663, 83492791)
+# The 9 (dy, dz) rows around a cell; each row is the run of cells dx = -1, 0, +1, which
+# are consecutive in the sorted order of `_cell_key` (x in the lowest bits).
+_ROWS = np.array([(j, k) for j in (-1, 0, 1) for k in (-1, 0, 1)], np.int32)
 
 
 def exclusion_lists(adjacency: Sequence[Sequence[int]], rings: int = 2) -> list[list[int]]:
@@ -50,71 +51,64 @@ def exclusion_lists(adjacency: Sequence[Sequence[int]], rings: int = 2) -> list[
   return out
 
 
-def hash_size_for(vertex_capacity: int) -> int:
-  """Buckets: the power of two >= 2 x capacity (few hash collisions)."""
-  return int(1 << int(np.ceil(np.log2(max(2 * vertex_capacity, 16)))))
-
-
 def _cell_key(cell, xp):
-  """Packs clamped integer cell coordinates [..., 3] into one int32 key."""
+  """Packs clamped integer cell coordinates [..., 3] into one int32, x in the low bits."""
   c = xp.clip(cell, -_COORD_HALF + 2, _COORD_HALF - 2) + _COORD_HALF
   return c[..., 0] | (c[..., 1] << _COORD_BITS) | (c[..., 2] << (2 * _COORD_BITS))
 
 
-def _bucket(cell, hash_size, xp):
-  c = xp.clip(cell, -_COORD_HALF + 2, _COORD_HALF - 2).astype(xp.int32)
-  h = (c[..., 0] * np.int32(_PRIMES[0])) ^ (c[..., 1] * np.int32(_PRIMES[1])) ^ (
-      c[..., 2] * np.int32(_PRIMES[2]))
-  return h & np.int32(hash_size - 1)
-
-
-def measure_occupancy(x: np.ndarray, cutoff: float, hash_size: int,
-                      exclude_nbr: np.ndarray | None = None) -> tuple[int, int]:
-  """Host-side (max bucket occupancy, max neighbours within cutoff) of positions x [V,3]."""
-  with np.errstate(over="ignore"):
-    cell = np.floor(np.asarray(x, np.float64) / cutoff).astype(np.int32)
-    b = _bucket(cell, hash_size, np)
-  occ_cell = int(np.bincount(b, minlength=hash_size).max())
+def measure_occupancy(x: np.ndarray, cutoff: float) -> tuple[int, int]:
+  """Host side: (max vertices in a run of 3 cells along x, max neighbours within cutoff)."""
+  x = np.asarray(x, np.float64)
+  cell = np.floor(x / cutoff).astype(np.int64)
+  keys, counts = np.unique(_cell_key(cell, np), return_counts=True)
+  lookup = dict(zip(keys.tolist(), counts.tolist()))
+  occ_row = 0
+  for key in keys.tolist():
+    occ_row = max(occ_row, sum(lookup.get(key + dx, 0) for dx in (-1, 0, 1)))
   from scipy.spatial import cKDTree
-  pairs = cKDTree(np.asarray(x, np.float64)).query_pairs(cutoff, output_type="ndarray")
+  pairs = cKDTree(x).query_pairs(cutoff, output_type="ndarray")
   counts = np.bincount(pairs.ravel(), minlength=len(x)) if len(pairs) else np.zeros(1, int)
-  return occ_cell, int(counts.max())
+  return int(occ_row), int(counts.max())
 
 
 def build_neighbours(x: jax.Array, vertex_mask: jax.Array, exclude_nbr: jax.Array,
-                     cutoff: jax.Array, cell_capacity: int, neighbour_capacity: int,
-                     hash_size: int):
-  """Neighbour list of all vertex pairs closer than `cutoff`, by a sorted spatial hash.
+                     cutoff: jax.Array, cell_capacity: int, neighbour_capacity: int):
+  """Neighbour list of all vertex pairs closer than `cutoff`, by a sorted cell list.
+
+  Cells are cubes of side `cutoff`; vertices are sorted by cell key (x fastest), so the
+  three cells dx = -1, 0, 1 of each of the 9 (dy, dz) rows around a vertex are one
+  contiguous range of the sorted order, found by binary search.
 
   Args:
     x: float32 [V, 3]; vertex_mask: bool [V]; exclude_nbr: int32 [V, Kx] (-1 padding).
     cutoff: search radius (scalar), also the cell side.
-    cell_capacity, neighbour_capacity, hash_size: static capacities M, K, H.
+    cell_capacity: static M, max vertices in one row range (3 cells).
+    neighbour_capacity: static K, max neighbours of a vertex.
   Returns:
     nbr int32 [V, K] (self id in empty slots), nbr_mask bool [V, K] (False for empty and
     excluded slots), cell_overflow bool [], nbr_overflow bool [], max_cell int32 [],
     max_nbr int32 [] (the occupancies needed, for reallocation).
   """
   v = x.shape[0]
-  m, k, h = cell_capacity, neighbour_capacity, hash_size
+  m, k = cell_capacity, neighbour_capacity
   ids = jnp.arange(v, dtype=jnp.int32)
   cell = jnp.floor(x / cutoff).astype(jnp.int32)
-  key = _cell_key(cell, jnp)
-  bucket = jnp.where(vertex_mask, _bucket(cell, h, jnp), h)
-  order = jnp.argsort(bucket).astype(jnp.int32)
-  table = jnp.searchsorted(bucket[order], jnp.arange(h + 1, dtype=jnp.int32)).astype(jnp.int32)
-
-  qcell = cell[:, None, :] + jnp.asarray(_OFFSETS)[None]       # [V, 27, 3]
-  qbucket = _bucket(qcell, h, jnp)
-  start = table[qbucket]
-  count = table[qbucket + 1] - start                           # [V, 27]
-  count = jnp.where(vertex_mask[:, None], count, 0)
+  key = jnp.where(vertex_mask, _cell_key(cell, jnp), jnp.int32(2 ** 31 - 1))
+  order = jnp.argsort(key).astype(jnp.int32)
+  skey = key[order]
+  rows = cell[:, None, :] + jnp.concatenate(
+      [jnp.zeros((9, 1), jnp.int32), jnp.asarray(_ROWS)], axis=1)[None]    # [V, 9, 3]
+  lo = _cell_key(rows - jnp.array([1, 0, 0], jnp.int32), jnp)
+  hi = _cell_key(rows + jnp.array([1, 0, 0], jnp.int32), jnp)
+  start = jnp.searchsorted(skey, lo.reshape(-1), side="left").reshape(v, 9).astype(jnp.int32)
+  stop = jnp.searchsorted(skey, hi.reshape(-1), side="right").reshape(v, 9).astype(jnp.int32)
+  count = jnp.where(vertex_mask[:, None], stop - start, 0)
   max_cell = jnp.max(count)
-  slot = start[..., None] + jnp.arange(m, dtype=jnp.int32)     # [V, 27, M]
+  slot = start[..., None] + jnp.arange(m, dtype=jnp.int32)                 # [V, 9, M]
   valid = jnp.arange(m) < count[..., None]
   cand = order[jnp.clip(slot, 0, v - 1)]
-  valid &= key[cand] == _cell_key(qcell, jnp)[..., None]
-  valid &= (cand != ids[:, None, None]) & vertex_mask[cand]
+  valid &= cand != ids[:, None, None]
   d2 = jnp.sum((x[cand] - x[:, None, None, :]) ** 2, axis=-1)
   valid &= d2 < cutoff * cutoff
   cand = cand.reshape(v, -1)
@@ -179,8 +173,7 @@ def separate(model, x: jax.Array, iterations: int = 30) -> jax.Array:
   p = model.params
   cutoff = p.collision_distance + p.collision_skin
   nbr, nbr_mask, *_ = build_neighbours(x, model.vertex_mask, model.exclude_nbr, cutoff,
-                                       model.cell_capacity, model.neighbour_capacity,
-                                       model.hash_size)
+                                       model.cell_capacity, model.neighbour_capacity)
   w = model.inv_mass
 
   def body(_, x):

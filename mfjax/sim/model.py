@@ -49,9 +49,8 @@ class ClothModel:
     faces: int32 [F, 3], padding [0, 0, 0].
     face_mask: bool [F].
     params: SimParams.
-    cell_capacity: static int, max vertices per spatial-hash bucket.
+    cell_capacity: static int, max vertices in a run of 3 collision cells along x.
     neighbour_capacity: static int, max self-collision candidates per vertex.
-    hash_size: static int, buckets in the spatial hash (a power of two).
   """
 
   rest_positions: jax.Array
@@ -75,7 +74,6 @@ class ClothModel:
   params: SimParams
   cell_capacity: int = struct.field(pytree_node=False, default=8)
   neighbour_capacity: int = struct.field(pytree_node=False, default=16)
-  hash_size: int = struct.field(pytree_node=False, default=4096)
 
   @property
   def vertex_capacity(self) -> int:
@@ -218,9 +216,7 @@ def build_model(vertices, faces, params: SimParams | None = None, *,
   vertex_mask = np.zeros(cap, bool)
   vertex_mask[:nv] = True
   cutoff = float(params.collision_distance) + float(params.collision_skin)
-  hash_size = collision.hash_size_for(cap)
-  occ_cell, occ_nbr = collision.measure_occupancy(pos[:nv], cutoff, hash_size,
-                                                  exclude_nbr[:nv])
+  occ_cell, occ_nbr = collision.measure_occupancy(pos[:nv], cutoff)
   cell_cap = int(cell_capacity) if cell_capacity else max(
       int(min_cell_capacity), int(np.ceil(occ_cell * capacity_factor)))
   nbr_cap = int(neighbour_capacity) if neighbour_capacity else max(
@@ -237,7 +233,7 @@ def build_model(vertices, faces, params: SimParams | None = None, *,
       tri_nbr=tri_nbr, tri_len=f32(tri_len), tri_mask=tri_mask,
       faces=faces_p, face_mask=np.arange(fcap) < len(f),
       params=jax.tree.map(lambda a: np.asarray(a, np.float32), params),
-      cell_capacity=cell_cap, neighbour_capacity=nbr_cap, hash_size=hash_size)
+      cell_capacity=cell_cap, neighbour_capacity=nbr_cap)
   return model if as_numpy else jax.tree.map(jnp.asarray, model)
 
 
@@ -282,7 +278,7 @@ def build_batch(meshes: Sequence, params: SimParams | None = None, *,
 
 def stack_models(models: Sequence[ClothModel], xp=jnp) -> ClothModel:
   """Stacks models of identical capacities along a new leading batch axis."""
-  statics = {(m.cell_capacity, m.neighbour_capacity, m.hash_size) for m in models}
+  statics = {(m.cell_capacity, m.neighbour_capacity) for m in models}
   if len(statics) != 1:
     raise ValueError(f"stack_models: models differ in static capacities {statics}")
   return jax.tree.map(lambda *xs: xp.stack(xs), *models)

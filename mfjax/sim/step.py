@@ -97,7 +97,7 @@ def step(model, state: ClothState, control: Control, self_collision: bool = True
     if self_collision:
       nbr, nbr_mask, cov, nov, mc, mn = collision.build_neighbours(
           x, model.vertex_mask, model.exclude_nbr, cutoff, model.cell_capacity,
-          model.neighbour_capacity, model.hash_size)
+          model.neighbour_capacity)
       bits = bits | jnp.where(cov, CELL_OVERFLOW, 0) | jnp.where(nov, NEIGHBOUR_OVERFLOW, 0)
       max_cell = jnp.maximum(max_cell, mc)
       max_nbr = jnp.maximum(max_nbr, mn)
