@@ -137,7 +137,16 @@ def bench_fps(args) -> Iterator[dict]:
                "k": 32, "latency_ms": 1e3 * r, "compile_s": c}
 
 
+def bench_ensemble(args) -> Iterator[dict]:
+    """The contact model's 160-sample ensemble + selection on 2048 points (issue 7)."""
+    from mfjax.control.contact import benchmark_ensemble
+    rec = benchmark_ensemble(repeats=args.repeats)
+    rec.pop("device", None)  # emit() adds the device line of this script
+    yield rec
+
+
 BENCHES: dict[str, Callable] = {
+    "ensemble": bench_ensemble,
     "fps": bench_fps,
     "cvae_train": bench_cvae_train,
     "cvae_infer": bench_cvae_infer,
