@@ -53,11 +53,11 @@
                   <body name="gripper" pos="0 0 0.097" gravcomp="1">
                     <geom name="palm" fromto="0 0 0 0 0 0.09" size="0.035" mass="0.6" rgba="0.3 0.3 0.32 1"/>
                     <body name="finger_left" pos="0 0.03 0.09" gravcomp="1">
-                      <joint name="finger_left" type="slide" axis="0 -1 0" range="0 0.03" damping="2"/>
+                      <joint name="finger_left" type="slide" axis="0 -1 0" range="-0.005 0.035" damping="2"/>
                       <geom name="finger_left" fromto="0 0 0 0 0 0.08" size="0.008" mass="0.05"/>
                     </body>
                     <body name="finger_right" pos="0 -0.03 0.09" gravcomp="1">
-                      <joint name="finger_right" type="slide" axis="0 1 0" range="0 0.03" damping="2"/>
+                      <joint name="finger_right" type="slide" axis="0 1 0" range="-0.005 0.035" damping="2"/>
                       <geom name="finger_right" fromto="0 0 0 0 0 0.08" size="0.008" mass="0.05"/>
                     </body>
                     <site name="fingertip" pos="0 0 0.172" size="0.008" rgba="1 0 0 1"/>
