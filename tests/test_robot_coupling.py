@@ -64,3 +64,13 @@ def test_arm_capsules_flatten_per_arm():
     np.testing.assert_allclose(p0[n:], a0, atol=1e-6)
     np.testing.assert_allclose(p1[n:], a1, atol=1e-6)
     np.testing.assert_allclose(r[n:], ra)
+
+
+def test_interpolate_joint_path():
+    q0 = jnp.zeros((2, 6))
+    qf = jnp.stack([jnp.ones((3, 6)) * jnp.arange(1, 4)[:, None], -jnp.ones((3, 6))])
+    q = np.asarray(robot.interpolate_joint_path(q0, qf, 4))
+    assert q.shape == (12, 2, 6)
+    np.testing.assert_allclose(q[3::4, 0, 0], [1, 2, 3])  # frame ends hit the waypoints
+    np.testing.assert_allclose(q[:4, 0, 0], [0.25, 0.5, 0.75, 1.0])
+    np.testing.assert_allclose(q[:, 1, 0], np.r_[[-0.25, -0.5, -0.75], -np.ones(9)])

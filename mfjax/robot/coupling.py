@@ -87,18 +87,40 @@ def step_with_arms(model: sim.ClothModel, state: sim.ClothState, control: sim.Co
                               arm_capsules(arm, mounts, q_end), **kwargs)
 
 
-def rollout_with_arms(model, state, controls: sim.Control, arm: Arm, mounts: Mount,
-                      q_start: jax.Array, q_frames: jax.Array, **kwargs):
-    """`sim.rollout` with the arms: controls with a leading [T], q_start [G, 6] and
-    q_frames [T, G, 6] (the arms at the end of each frame).
+def interpolate_joint_path(q_start: jax.Array, q_frames: jax.Array, steps_per_frame: int) -> jax.Array:
+    """Per-step joint angles [k * spf, G, 6] between q_start [G, 6] and the frame
+    waypoints q_frames [G, k, 6] (linear; the last step of frame i is q_frames[:, i])."""
+    g, k, _ = q_frames.shape
+    pts = jnp.concatenate([q_start[:, None], q_frames], axis=1)  # [G, k+1, 6]
+    t = (jnp.arange(k * steps_per_frame, dtype=jnp.float32) + 1.0) / steps_per_frame
+    i0 = jnp.clip(jnp.floor(t).astype(jnp.int32), 0, k - 1)
+    a = (t - i0)[None, :, None]
+    q = pts[:, i0] * (1.0 - a) + pts[:, i0 + 1] * a
+    return jnp.swapaxes(q, 0, 1)
 
-    Returns (final state, frames float32 [T, V, 3])."""
+
+def rollout_with_arms(model, state, controls: sim.Control, arm: Arm, mounts: Mount,
+                      q_start: jax.Array, q_steps: jax.Array, record_every: int = 1, **kwargs):
+    """`sim.rollout` with the arms: controls with a leading [T], q_start [G, 6] and
+    q_steps [T, G, 6] (the arms at the end of each step; `interpolate_joint_path`).
+
+    Returns (final state, frames float32 [T // record_every, V, 3]) like `sim.rollout`."""
+    t = controls.gripper_pos.shape[0]
+    if t % record_every or q_steps.shape[0] != t:
+        raise ValueError(f"rollout_with_arms: {t} steps, {q_steps.shape[0]} joint steps, "
+                         f"record_every={record_every}")
 
     def one(carry, xs):
         s, q0 = carry
         c, q1 = xs
         s = step_with_arms(model, s, c, arm, mounts, q0, q1, **kwargs)
-        return (s, q1), s.positions
+        return (s, q1), None
 
-    (state, _), frames = jax.lax.scan(one, (state, q_start), (controls, q_frames))
+    def rec(carry, xs):
+        carry, _ = jax.lax.scan(one, carry, xs)
+        return carry, carry[0].positions
+
+    xs = jax.tree.map(lambda a: a.reshape((t // record_every, record_every) + a.shape[1:]),
+                      (controls, q_steps))
+    (state, _), frames = jax.lax.scan(rec, (state, q_start), xs)
     return state, frames
