@@ -233,3 +233,24 @@ def test_mjx_servo_tracks_plan(arm, mount):
     fk = np.asarray(jax.vmap(lambda qq: robot.fingertip(arm, mount, qq))(q))
     np.testing.assert_allclose(fk, tip, atol=1e-4)
     assert np.all(np.isfinite(np.asarray(d.qvel)))
+
+
+def test_capsule_mesh():
+    p0 = np.array([[0.0, 0.0, 0.0], [0.1, 0.2, 0.3]])
+    p1 = np.array([[0.0, 0.0, 0.5], [0.4, 0.2, 0.3]])
+    r = np.array([0.05, 0.02])
+    v, f = robot.capsule_mesh(p0, p1, r, segments=8)
+    assert v.shape == (32, 3) and f.shape == (2 * 4 * 7, 3) and f.max() == 31
+    for k in range(2):
+        ring = v[16 * k:16 * (k + 1)]
+        ab = p1[k] - p0[k]
+        t = (ring - p0[k]) @ ab / (ab @ ab)
+        d = np.linalg.norm(ring - (p0[k] + t[:, None] * ab), axis=1)
+        np.testing.assert_allclose(d, r[k], atol=1e-6)
+        np.testing.assert_allclose(np.sort(t), np.r_[np.zeros(8), np.ones(8)], atol=1e-6)
+    # Each capsule's faces use its own vertices only, and every vertex is used.
+    assert set(np.unique(f[: len(f) // 2])) == set(range(16))
+    vj, fj = robot.capsule_mesh(jnp.asarray(p0, jnp.float32), jnp.asarray(p1, jnp.float32),
+                                jnp.asarray(r, jnp.float32), segments=8)
+    np.testing.assert_allclose(vj, v, atol=1e-6)
+    np.testing.assert_array_equal(fj, f)

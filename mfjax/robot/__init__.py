@@ -11,7 +11,7 @@
 from mfjax.robot.arm import (HOME_Q, JOINT_SPEED_LIMIT, MJCF_PATH, Arm, Frames, Mount,
                              clip_to_limits, default_mounts, fingertip, fingertip_pose,
                              flange_pose, frames, load_arm, mjx_kinematics, mount_at)
-from mfjax.robot.capsules import capsules, closest_on_segments, push_out_of_capsules, table_clearance
+from mfjax.robot.capsules import capsule_mesh, capsules, closest_on_segments, push_out_of_capsules, table_clearance
 from mfjax.robot.coupling import (apply_capsules, arm_capsules, interpolate_joint_path,
                                    rollout_with_arms, split_model,
                                    step_with_arms, step_with_capsules)
@@ -29,5 +29,5 @@ __all__ = [
     "execute_waypoints", "assign_arms", "reachability", "workspace_grid", "capsules",
     "push_out_of_capsules", "closest_on_segments", "table_clearance", "init_data",
     "track_joint_path", "apply_capsules", "arm_capsules", "step_with_arms", "rollout_with_arms",
-    "step_with_capsules", "split_model", "interpolate_joint_path",
+    "step_with_capsules", "split_model", "interpolate_joint_path", "capsule_mesh",
 ]

@@ -81,3 +81,31 @@ def push_out_of_capsules(x: jax.Array, p0: jax.Array, p1: jax.Array, radius: jax
 
     x, _ = jax.lax.scan(one, x, (p0, p1, rr))
     return x
+
+
+def capsule_mesh(p0, p1, radius, segments: int = 8):
+    """A triangle mesh of the capsules' cylinders (for drawing the arm in the garment's
+    renders): vertices float32 [L * 2 * segments, 3] and faces int32 [L * 4 * (segments - 1), 3]
+    (sides and flat end caps; the topology depends only on L and segments, so the faces
+    are fixed over an animation). NumPy or JAX inputs p0, p1 [L, 3], radius [L]."""
+    xp = jnp if isinstance(p0, jax.Array) else np
+    p0, p1, radius = xp.asarray(p0), xp.asarray(p1), xp.asarray(radius)
+    axis = p1 - p0
+    axis = axis / xp.maximum(xp.linalg.norm(axis, axis=-1, keepdims=True), 1e-12)
+    helper = xp.where(xp.abs(axis[:, 2:3]) < 0.9, xp.asarray([[0.0, 0.0, 1.0]]), xp.asarray([[1.0, 0.0, 0.0]]))
+    u = xp.cross(axis, helper)
+    u = u / xp.linalg.norm(u, axis=-1, keepdims=True)
+    w = xp.cross(axis, u)
+    ang = xp.arange(segments) * (2 * np.pi / segments)
+    ring = (xp.cos(ang)[None, :, None] * u[:, None] + xp.sin(ang)[None, :, None] * w[:, None]) * radius[:, None, None]
+    verts = xp.concatenate([p0[:, None] + ring, p1[:, None] + ring], axis=1).reshape(-1, 3)
+    n = segments
+    i = np.arange(n)
+    j = (i + 1) % n
+    side = np.concatenate([np.stack([i, j, n + i], 1), np.stack([j, n + j, n + i], 1)])
+    fan = np.arange(1, n - 1)
+    caps = np.concatenate([np.stack([np.zeros_like(fan), fan + 1, fan], 1),
+                           np.stack([np.full_like(fan, n), n + fan, n + fan + 1], 1)])
+    one = np.concatenate([side, caps])
+    faces = (one[None] + (2 * n * np.arange(p0.shape[0]))[:, None, None]).reshape(-1, 3)
+    return verts.astype(xp.float32), faces.astype(np.int32)
