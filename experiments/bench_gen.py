@@ -40,6 +40,8 @@ def parse_args(argv=None):
     p.add_argument("--variants", choices=("all", "default"), default="all")
     p.add_argument("--frames", type=int, default=20)
     p.add_argument("--steps-per-frame", type=int, default=6)
+    p.add_argument("--num-points", type=int, default=2048,
+                   help="points sampled per trajectory (the same vertex ids in every frame)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=None,
                    help="host worker processes (default: as gen_data)")
@@ -71,7 +73,7 @@ def main(argv=None) -> int:
                 else {c: args.garments_per_category for c in cats})
     config = gen.GenConfig(garments=garments, resolution=args.resolution, batch=args.batch,
                            variants=args.variants, seed=args.seed, frames=args.frames,
-                           steps_per_frame=args.steps_per_frame)
+                           steps_per_frame=args.steps_per_frame, num_points=args.num_points)
     devices = jax.local_devices()
     accel = devices[0].platform != "cpu"
     workers = args.workers if args.workers is not None else (

@@ -36,6 +36,9 @@ def parse_args(argv=None):
     p.add_argument("--validate", metavar="DIR", help="check a dataset and exit 0 only if sound")
     p.add_argument("--garments-per-category", type=int, default=None,
                    help="garments of each category (default: the paper's 666/121/146/277)")
+    p.add_argument("--garments", default=None, metavar="CAT=N,...",
+                   help="garments per category, e.g. 'no-sleeve=3,pants=1' (overrides "
+                        "--garments-per-category and --categories)")
     p.add_argument("--categories", default="no-sleeve,short-sleeve,long-sleeve,pants")
     p.add_argument("--resolution", type=int, default=2000, help="target vertices per garment")
     p.add_argument("--batch", type=int, default=16,
@@ -46,6 +49,8 @@ def parse_args(argv=None):
                    help="garment id divisible by this goes to the test split")
     p.add_argument("--frames", type=int, default=20, help="recorded frames per stage (+1)")
     p.add_argument("--steps-per-frame", type=int, default=6)
+    p.add_argument("--num-points", type=int, default=2048,
+                   help="points sampled per trajectory (the same vertex ids in every frame)")
     p.add_argument("--workers", type=int, default=None,
                    help="CPU processes for meshing/metrics/writing (default: 0 on a CPU-only "
                         "machine, else min(15, cores - 1))")
@@ -62,6 +67,27 @@ def parse_args(argv=None):
                    help="persistent XLA compilation cache directory (reused across runs)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p.parse_args(argv)
+
+
+def parse_garments(args) -> dict:
+    """Garments per category from --garments, or --categories and --garments-per-category."""
+    from mfjax.folding.generate import PAPER_GARMENTS
+    from mfjax.garments.garment import CATEGORIES
+    if args.garments:
+        out = {}
+        for item in args.garments.split(","):
+            cat, sep, n = item.strip().partition("=")
+            if not sep or not n.strip().isdigit():
+                raise ValueError(f"--garments: expected CATEGORY=N, got {item.strip()!r}")
+            out[cat.strip()] = int(n)
+    else:
+        cats = [c.strip() for c in args.categories.split(",") if c.strip()]
+        n = args.garments_per_category
+        out = {c: (PAPER_GARMENTS.get(c, 0) if n is None else n) for c in cats}
+    for c in out:
+        if c not in CATEGORIES:
+            raise ValueError(f"unknown category {c!r}; expected one of {CATEGORIES}")
+    return out
 
 
 def validate(path: str) -> int:
@@ -118,21 +144,17 @@ def main(argv=None) -> int:
                                    num_processes=args.num_processes, process_id=args.process_id)
 
     from mfjax.folding import generate as gen
-    from mfjax.garments.garment import CATEGORIES
 
-    cats = [c.strip() for c in args.categories.split(",") if c.strip()]
-    for c in cats:
-        if c not in CATEGORIES:
-            print(f"gen_data: unknown category {c!r}; expected {CATEGORIES}", file=sys.stderr)
-            return 2
-    if args.garments_per_category is None:
-        garments = {c: gen.PAPER_GARMENTS[c] for c in cats}
-    else:
-        garments = {c: args.garments_per_category for c in cats}
+    try:
+        garments = parse_garments(args)
+    except ValueError as e:
+        print(f"gen_data: {e}", file=sys.stderr)
+        return 2
     try:
         config = gen.GenConfig(garments=garments, resolution=args.resolution, batch=args.batch,
                                variants=args.variants, seed=args.seed, test_every=args.test_every,
-                               frames=args.frames, steps_per_frame=args.steps_per_frame)
+                               frames=args.frames, steps_per_frame=args.steps_per_frame,
+                               num_points=args.num_points)
     except ValueError as e:
         print(f"gen_data: {e}", file=sys.stderr)
         return 2
@@ -146,12 +168,17 @@ def main(argv=None) -> int:
                       "trajectories": gen.num_trajectories(config), "workers": workers,
                       "devices": [str(d) for d in jax.local_devices()]}), flush=True)
     t0 = time.time()
-    summary = gen.generate_dataset(config, args.out, process_index=pid, process_count=nproc,
-                                   workers=workers, max_shards=args.max_shards,
-                                   progress=not args.no_progress)
+    try:
+        summary = gen.generate_dataset(config, args.out, process_index=pid, process_count=nproc,
+                                       workers=workers, max_shards=args.max_shards,
+                                       progress=not args.no_progress)
+    except ValueError as e:  # e.g. the directory holds a dataset of another config
+        print(f"gen_data: {e}", file=sys.stderr)
+        return 2
     report = {"process": pid, "shards_mine": summary["shards"], "shards_made": summary["to_do"],
               "trajectories_made": summary["made"], **summary["stats"],
               "seconds": round(summary["seconds"], 1),
+              "timings_s": {k: round(v, 1) for k, v in summary["timings"].items()},
               "trajectories_per_s": round(summary["made"] / max(summary["seconds"], 1e-9), 3)}
     print(json.dumps(report), flush=True)
     if args.max_shards is not None:

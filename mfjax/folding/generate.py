@@ -37,7 +37,7 @@ import numpy as np
 
 from mfjax import metrics, sim
 from mfjax.folding.plans import FoldTiming, plan_stage, stage_controls
-from mfjax.folding.program import GRASP_CAPACITY, grasp_set
+from mfjax.folding.program import GRASP_CAPACITY, SEPARATE_ITERATIONS, grasp_set
 from mfjax.folding.stages import DEFAULT_SEQUENCE, SEQUENCES, task_id
 from mfjax.garments import procedural
 from mfjax.garments.garment import CATEGORIES
@@ -225,14 +225,15 @@ def build_shard_models(config: GenConfig, garments, sim_params: sim.SimParams):
         try:
             singles = [sim.build_model(g.vertices, g.faces, sim_params, **caps,
                                        min_cell_capacity=CELL_CAPACITY,
-                                       min_neighbour_capacity=NEIGHBOUR_CAPACITY)
+                                       min_neighbour_capacity=NEIGHBOUR_CAPACITY, as_numpy=True)
                        for g in garments]
             break
         except ValueError:
             # A garment exceeds a base capacity: raise the shard's to what its garments need
             # (any other problem with a mesh raises again from the unpadded build).
             for g in garments:
-                nat = _natural_capacities(sim.build_model(g.vertices, g.faces, sim_params))
+                nat = _natural_capacities(sim.build_model(g.vertices, g.faces, sim_params,
+                                                          as_numpy=True))
                 caps = {k: max(caps[k], nat[k]) for k in caps}
     else:  # pragma: no cover - the second pass uses capacities >= every garment's needs
         raise AssertionError("unreachable")
@@ -313,7 +314,9 @@ def _rollout_fn(steps_per_frame: int, self_collision: bool):
 
 @functools.lru_cache(maxsize=None)
 def _init_fn():
-    return jax.jit(jax.vmap(sim.init))
+    # Layers meshed closer than the collision distance are pushed apart first (as
+    # `program.fold_sequence_host` does), so the first steps do not pop.
+    return jax.jit(jax.vmap(lambda m: sim.init(m, separate_iterations=SEPARATE_ITERATIONS)))
 
 
 @dataclasses.dataclass
