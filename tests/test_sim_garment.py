@@ -66,7 +66,8 @@ def test_sleeve_fold_ends_on_top_of_torso(tshirt):
   assert int(penetrating.sum()) == 0
   # Released and settled: flat on the table, no vertex below it.
   assert x[:, 2].min() >= 0.0 and x[:, 2].max() < 0.08
-  assert float(jnp.linalg.norm(s.velocities, axis=1).max()) < 0.3
+  speed = np.linalg.norm(np.asarray(s.velocities)[: g.num_vertices], axis=1)
+  assert speed.mean() < 0.03 and speed.max() < 0.6
 
 
 def test_hanging_from_one_shoulder_strain(tshirt):

@@ -132,29 +132,28 @@ def collision_corrections(x: jax.Array, x0: jax.Array, w: jax.Array, nbr: jax.Ar
   """Jacobi corrections keeping listed pairs >= `distance` apart, with layer friction.
 
   Args:
-    x: float32 [V, 3] current positions; x0: float32 [V, 3] positions at substep start.
+    x: float32 [3, V] current positions (structure of arrays); x0: float32 [3, V]
+      positions at substep start.
     w: float32 [V] inverse masses; nbr, nbr_mask: the neighbour list [V, K].
     distance: collision distance; friction: Coulomb coefficient between layers.
   Returns:
-    (dx float32 [V, 3], count float32 [V] active contacts).
+    (dx float32 [3, V], count float32 [V] active contacts).
   """
-  xj = x[nbr]
   wj = w[nbr]
   wi = w[:, None]
-  d = x[:, None, :] - xj
-  dist = safe_norm(d)
+  d = x[:, :, None] - x[:, nbr]                    # [3, V, K]
+  dist = safe_norm(d, axis=0)
   pen = distance - dist
   wsum = wi + wj
   active = nbr_mask & (pen > 0.0) & (wsum > 0.0)
   share = jnp.where(active, wi / jnp.where(active, wsum, 1.0), 0.0)
-  n = d / dist[..., None]
-  push = (share * pen)[..., None] * n
-  rel = (x[:, None, :] - x0[:, None, :]) - (xj - x0[nbr])
-  rel_t = rel - jnp.sum(rel * n, axis=-1, keepdims=True) * n
-  t_len = safe_norm(rel_t)
+  n = d / dist[None]
+  disp = x - x0
+  rel = disp[:, :, None] - disp[:, nbr]
+  rel_t = rel - jnp.sum(rel * n, axis=0, keepdims=True) * n
+  t_len = safe_norm(rel_t, axis=0)
   frac = jnp.minimum(1.0, friction * jnp.maximum(pen, 0.0) / t_len)
-  fric = -(share * frac)[..., None] * rel_t
-  dx = jnp.sum(push + fric, axis=1)
+  dx = jnp.sum((share * pen)[None] * n - (share * frac)[None] * rel_t, axis=2)
   count = jnp.sum(active & (wi > 0.0), axis=1).astype(x.dtype)
   return dx, count
 
@@ -176,10 +175,10 @@ def separate(model, x: jax.Array, iterations: int = 30) -> jax.Array:
                                        model.cell_capacity, model.neighbour_capacity)
   w = model.inv_mass
 
-  def body(_, x):
-    dx, cnt = collision_corrections(x, x, w, nbr, nbr_mask, p.collision_distance, 0.0)
-    x = x + dx / jnp.maximum(cnt, 1.0)[:, None]
-    z = jnp.where(w > 0.0, jnp.maximum(x[:, 2], p.table_height), x[:, 2])
-    return x.at[:, 2].set(z)
+  def body(_, xs):
+    dx, cnt = collision_corrections(xs, xs, w, nbr, nbr_mask, p.collision_distance, 0.0)
+    xs = xs + dx / jnp.maximum(cnt, 1.0)[None]
+    z = jnp.where(w > 0.0, jnp.maximum(xs[2], p.table_height), xs[2])
+    return xs.at[2].set(z)
 
-  return jax.lax.fori_loop(0, iterations, body, x)
+  return jax.lax.fori_loop(0, iterations, body, x.T).T

@@ -44,10 +44,13 @@ def update_grasp(state, control, vertex_mask: jax.Array, radius):
 
 def kinematic_positions(x: jax.Array, owner: jax.Array, offset: jax.Array,
                         gripper_pos: jax.Array) -> jax.Array:
-  """Positions with held vertices placed at gripper_pos[owner] + offset. x [V,3]."""
+  """Held vertices placed at gripper_pos[owner] + offset.
+
+  x: float32 [3, V] (structure of arrays); offset: float32 [3, V]; gripper_pos [G, 3].
+  """
   held = owner >= 0
-  target = gripper_pos[jnp.clip(owner, 0)] + offset
-  return jnp.where(held[:, None], target, x)
+  target = gripper_pos.T[:, jnp.clip(owner, 0)] + offset
+  return jnp.where(held[None], target, x)
 
 
 def grasped_vertex_ids(state, gripper: int, capacity: int) -> jax.Array:

@@ -55,8 +55,8 @@ class SimParams:
   substeps: int = struct.field(pytree_node=False, default=15)
   iterations: int = struct.field(pytree_node=False, default=1)
   collision_every: int = struct.field(pytree_node=False, default=5)
-  tether_iterations: int = struct.field(pytree_node=False, default=4)
-  contact_passes: int = struct.field(pytree_node=False, default=2)
+  tether_iterations: int = struct.field(pytree_node=False, default=2)
+  contact_passes: int = struct.field(pytree_node=False, default=1)
   gravity: jnp.ndarray = struct.field(default_factory=lambda: jnp.array([0.0, 0.0, -9.81], jnp.float32))
   density: float = 0.18
   stretch_compliance: float = 0.0

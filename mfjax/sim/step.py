@@ -28,7 +28,7 @@ def _solve(model, x, x0, w, nbr, nbr_mask, tdist, tanchor, h, self_collision):
         x, w, model.edge_nbr, model.edge_rest, model.edge_mask, p.stretch_compliance / h**2, lam_e)
     dxb, cb, lam_b = stretch.distance_corrections(
         x, w, model.bend_nbr, model.bend_rest, model.bend_mask, p.bend_compliance / h**2, lam_b)
-    x = x + om * (dxe / jnp.maximum(ce, 1.0)[:, None] + dxb / jnp.maximum(cb, 1.0)[:, None])
+    x = x + om * (dxe / jnp.maximum(ce, 1.0)[None] + dxb / jnp.maximum(cb, 1.0)[None])
     if p.tether_iterations:
       x = tether.project_tethers(x, w, tdist, tanchor)
     # Contacts are few per vertex and one side often rests on the table: sum their
@@ -67,50 +67,57 @@ def step(model, state: ClothState, control: Control, self_collision: bool = True
       tdist, tanchor = tdist.at[g].set(dg), tanchor.at[g].set(ag)
   end_pos = control.gripper_pos.astype(jnp.float32)
   w = jnp.where(owner >= 0, 0.0, model.inv_mass)
-  free = (w > 0.0)[:, None]
+  free = (w > 0.0)[None]
   cutoff = p.collision_distance + p.collision_skin
   decay = jnp.exp(-p.damping * h)
+  g_h = (h * p.gravity)[:, None]
+  offset_t = offset.T
+  vmask = model.vertex_mask[None]
+  num_real = jnp.maximum(jnp.sum(model.vertex_mask), 1)
 
+  # Inside the substeps positions and velocities are structure-of-arrays [3, V].
   def substep(carry, s):
     x, v, bits, nbr, nbr_mask, x_built = carry
     frac = (s + 1).astype(jnp.float32) / n
     gp = start_pos + (end_pos - start_pos) * frac
-    v = v + jnp.where(free, h * p.gravity, 0.0)
-    speed = stretch.safe_norm(v, keepdims=True)
+    v = v + jnp.where(free, g_h, 0.0)
+    speed = stretch.safe_norm(v, axis=0)
     too_fast = speed > p.max_speed
-    v = jnp.where(too_fast, v * (p.max_speed / speed), v)
-    xp = grasp.kinematic_positions(x + h * v, owner, offset, gp)
+    v = jnp.where(too_fast[None], v * (p.max_speed / speed)[None], v)
+    xp = grasp.kinematic_positions(x + h * v, owner, offset_t, gp)
     xn = _solve(model, xp, x, w, nbr, nbr_mask, tdist, tanchor, h, self_collision)
-    v = (xn - x) / h * decay
+    v = (xn - x) * (decay / h)
     bad = jnp.any(too_fast) | ~jnp.all(jnp.isfinite(xn))
     bits = bits | jnp.where(bad, NONFINITE, 0)
     if self_collision:
       # Pair distances change only through relative motion: discount the mean translation.
-      disp = (xn - x_built) * model.vertex_mask[:, None]
-      mean = jnp.sum(disp, axis=0) / jnp.maximum(jnp.sum(model.vertex_mask), 1)
-      moved = jnp.max(jnp.sum((disp - mean) ** 2, axis=-1) * model.vertex_mask)
+      disp = (xn - x_built) * vmask
+      mean = jnp.sum(disp, axis=1, keepdims=True) / num_real
+      moved = jnp.max(jnp.sum((disp - mean) ** 2, axis=0) * model.vertex_mask)
       bits = bits | jnp.where(moved > (0.5 * p.collision_skin) ** 2, SKIN_EXCEEDED, 0)
     return (xn, v, bits, nbr, nbr_mask, x_built), None
 
   def chunk(carry, c):
     x, v, bits, max_cell, max_nbr = carry
+    num = x.shape[1]
     if self_collision:
       nbr, nbr_mask, cov, nov, mc, mn = collision.build_neighbours(
-          x, model.vertex_mask, model.exclude_nbr, cutoff, model.cell_capacity,
+          x.T, model.vertex_mask, model.exclude_nbr, cutoff, model.cell_capacity,
           model.neighbour_capacity)
       bits = bits | jnp.where(cov, CELL_OVERFLOW, 0) | jnp.where(nov, NEIGHBOUR_OVERFLOW, 0)
       max_cell = jnp.maximum(max_cell, mc)
       max_nbr = jnp.maximum(max_nbr, mn)
     else:
-      nbr = jnp.zeros((x.shape[0], 1), jnp.int32)
-      nbr_mask = jnp.zeros((x.shape[0], 1), bool)
+      nbr = jnp.zeros((num, 1), jnp.int32)
+      nbr_mask = jnp.zeros((num, 1), bool)
     (x, v, bits, *_), _ = jax.lax.scan(
         substep, (x, v, bits, nbr, nbr_mask, x), c * every + jnp.arange(every))
     return (x, v, bits, max_cell, max_nbr), None
 
-  init = (state.positions, state.velocities, state.error_bits, state.max_cell_occupancy,
+  init = (state.positions.T, state.velocities.T, state.error_bits, state.max_cell_occupancy,
           state.max_neighbours)
   (x, v, bits, max_cell, max_nbr), _ = jax.lax.scan(chunk, init, jnp.arange(n // every))
+  x, v = x.T, v.T
   return state.replace(
       positions=x, velocities=v, grasp_owner=owner, grasp_offset=offset,
       tether_dist=tdist, tether_anchor=tanchor,

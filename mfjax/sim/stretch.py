@@ -25,26 +25,28 @@ def distance_corrections(x: jax.Array, w: jax.Array, nbr: jax.Array, rest: jax.A
                          lam: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
   """Per-vertex XPBD corrections of distance constraints |x_i - x_j| = rest_ij.
 
+  Positions are structure-of-arrays inside the solver ([3, V]: the gathered [3, V, K]
+  blocks vectorise along K, 2-3x faster on the CPU than [V, K, 3]).
+
   Args:
-    x: float32 [V, 3] positions.
+    x: float32 [3, V] positions.
     w: float32 [V] inverse masses (0 = fixed or kinematic).
     nbr: int32 [V, K] neighbour ids; rest: float32 [V, K]; mask: bool [V, K].
     alpha_tilde: compliance / h^2 (scalar).
     lam: float32 [V, K] Lagrange multipliers accumulated in this substep.
   Returns:
-    (dx float32 [V, 3] summed corrections, count float32 [V] active constraints,
+    (dx float32 [3, V] summed corrections, count float32 [V] active constraints,
      new lam float32 [V, K]).
   """
-  xj = x[nbr]                                      # [V, K, 3]
+  d = x[:, nbr] - x[:, :, None]                    # [3, V, K]
   wj = w[nbr]
-  d = xj - x[:, None, :]
-  dist = safe_norm(d)
+  dist = safe_norm(d, axis=0)
   c = dist - rest
   wi = w[:, None]
   denom = wi + wj + alpha_tilde
   active = mask & (denom > 0.0)
   dlam = jnp.where(active, (c - alpha_tilde * lam) / jnp.where(active, denom, 1.0), 0.0)
-  dx = jnp.sum((wi * dlam / dist)[..., None] * d, axis=1)
+  dx = jnp.sum((wi * dlam / dist)[None] * d, axis=2)
   count = jnp.sum(active & (wi > 0.0), axis=1).astype(x.dtype)
   return dx, count, lam + dlam
 

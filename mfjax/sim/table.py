@@ -19,17 +19,18 @@ def table_contact(x: jax.Array, x0: jax.Array, w: jax.Array, height, mu_static,
   """Projects free vertices above the table and applies friction.
 
   Args:
-    x: float32 [V, 3] positions after the other constraints; x0: float32 [V, 3] positions
-      at the start of the substep; w: float32 [V] inverse masses (0: not moved).
+    x: float32 [3, V] positions (structure of arrays) after the other constraints;
+      x0: float32 [3, V] positions at the start of the substep; w: float32 [V] inverse
+      masses (0: not moved).
   Returns:
-    float32 [V, 3] corrected positions.
+    float32 [3, V] corrected positions.
   """
-  pen = height - x[:, 2]
+  pen = height - x[2]
   touching = (pen > 0.0) & (w > 0.0)
-  dxy = x[:, :2] - x0[:, :2]
-  t = safe_norm(dxy)
+  dxy = x[:2] - x0[:2]
+  t = safe_norm(dxy, axis=0)
   static = t < mu_static * pen
   keep = jnp.where(static, 0.0, 1.0 - jnp.minimum(1.0, mu_kinetic * pen / t))
-  xy = jnp.where(touching[:, None], x0[:, :2] + keep[:, None] * dxy, x[:, :2])
-  z = jnp.where(touching, height, x[:, 2])
-  return jnp.concatenate([xy, z[:, None]], axis=1)
+  xy = jnp.where(touching[None], x0[:2] + keep[None] * dxy, x[:2])
+  z = jnp.where(touching, height, x[2])
+  return jnp.concatenate([xy, z[None]], axis=0)

@@ -96,11 +96,13 @@ def eikonal_sweep(dist: jax.Array, anchor: jax.Array, tri_nbr: jax.Array, tri_le
 
 
 def project_tethers(x: jax.Array, w: jax.Array, dist: jax.Array, anchor: jax.Array) -> jax.Array:
-  """Moves each free vertex back inside its tether spheres. dist, anchor: [G, V]."""
+  """Moves each free vertex back inside its tether spheres.
+
+  x: float32 [3, V] (structure of arrays); dist float32 [G, V]; anchor int32 [G, V].
+  """
   for g in range(dist.shape[0]):
-    p = x[anchor[g]]
-    d = x - p
-    r = safe_norm(d)
+    d = x - x[:, anchor[g]]
+    r = safe_norm(d, axis=0)
     over = (w > 0.0) & (dist[g] < FAR) & (r > dist[g])
-    x = jnp.where(over[:, None], p + d * (dist[g] / r)[:, None], x)
+    x = jnp.where(over[None], x - d * (1.0 - dist[g] / r)[None], x)
   return x
