@@ -1,7 +1,8 @@
 """Dataset-generation throughput: JSON lines with the device, the sizes and trajectories/s.
 
-  python -m experiments.bench_gen [--garments-per-category N] [--resolution R] [--batch B]
-                                  [--categories ...] [--variants all|default] [--workers W]
+  python -m experiments.bench_gen [--garments-per-category N | --garments CAT=N,... | --paper]
+                                  [--resolution R] [--batch B[,B2..]] [--devices N[,N2..]]
+                                  [--variants all|default] [--workers W]
 
 Runs the real generator (`mfjax.folding.generate.generate_dataset`: meshing, folding on
 every local device, metrics, checksummed shards) into a temporary directory and prints one
@@ -11,6 +12,7 @@ block the pipeline, so they are part of the wall time), trajectories/s with and 
 the compile time, where the time went (waiting for meshing, folding, waiting for metrics
 and writing), the estimated time for the paper-size dataset (3376 trajectories) and the
 machine's load average (the CPU box is shared). `--paper` uses MetaFold's 1210 garments.
+Comma lists of batches / device counts print one line each (the same garments).
 """
 
 from __future__ import annotations
@@ -35,8 +37,10 @@ def parse_args(argv=None):
     p.add_argument("--garments-per-category", type=int, default=8)
     p.add_argument("--paper", action="store_true", help="MetaFold's 666/121/146/277 garments")
     p.add_argument("--categories", default="no-sleeve,short-sleeve,long-sleeve,pants")
+    p.add_argument("--garments", default=None, metavar="CAT=N,...",
+                   help="garments per category, e.g. 'no-sleeve=8,pants=3' (overrides the above)")
     p.add_argument("--resolution", type=int, default=2000)
-    p.add_argument("--batch", type=int, default=16)
+    p.add_argument("--batch", default="16", help="garments per shard; a comma list runs each")
     p.add_argument("--variants", choices=("all", "default"), default="all")
     p.add_argument("--frames", type=int, default=20)
     p.add_argument("--steps-per-frame", type=int, default=6)
@@ -45,9 +49,22 @@ def parse_args(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=None,
                    help="host worker processes (default: as gen_data)")
+    p.add_argument("--devices", default=None,
+                   help="use the first N local devices (default: all); a comma list (e.g. "
+                        "1,8) runs each, for the scaling efficiency")
     p.add_argument("--keep", default=None, help="write the dataset here instead of a temp dir")
     p.add_argument("--compile-cache", default=None)
     return p.parse_args(argv)
+
+
+def _ints(text: str, name: str) -> list[int]:
+    try:
+        vals = [int(v) for v in str(text).split(",") if v.strip()]
+    except ValueError:
+        raise SystemExit(f"bench_gen: {name} must be an integer or a comma list, got {text!r}")
+    if not vals or min(vals) < 1:
+        raise SystemExit(f"bench_gen: {name} must be >= 1, got {text!r}")
+    return vals
 
 
 def main(argv=None) -> int:
@@ -67,45 +84,66 @@ def main(argv=None) -> int:
                 compile_s["backend"] += duration
     monitoring.register_event_duration_secs_listener(listener)
 
+    from experiments.gen_data import parse_garments
     from mfjax.folding import generate as gen
-    cats = [c.strip() for c in args.categories.split(",") if c.strip()]
-    garments = ({c: gen.PAPER_GARMENTS[c] for c in cats} if args.paper
-                else {c: args.garments_per_category for c in cats})
-    config = gen.GenConfig(garments=garments, resolution=args.resolution, batch=args.batch,
-                           variants=args.variants, seed=args.seed, frames=args.frames,
-                           steps_per_frame=args.steps_per_frame, num_points=args.num_points)
-    devices = jax.local_devices()
-    accel = devices[0].platform != "cpu"
+    if args.paper:
+        args.garments, args.garments_per_category = None, None
+    garments = parse_garments(args)
+    local = jax.local_devices()
+    device_counts = [len(local)] if args.devices is None else _ints(args.devices, "--devices")
+    if max(device_counts) > len(local):
+        print(f"bench_gen: --devices must be in 1..{len(local)}", file=sys.stderr)
+        return 2
+    accel = local[0].platform != "cpu"
     workers = args.workers if args.workers is not None else (
         min(15, (os.cpu_count() or 1) - 1) if accel else 0)
-    root = args.keep or tempfile.mkdtemp(prefix="mfjax-bench-gen-")
+    for nd in device_counts:
+        for batch in _ints(args.batch, "--batch"):
+            config = gen.GenConfig(garments=garments, resolution=args.resolution, batch=batch,
+                                   variants=args.variants, seed=args.seed, frames=args.frames,
+                                   steps_per_frame=args.steps_per_frame,
+                                   num_points=args.num_points)
+            line = run_one(gen, config, local[:nd], workers, args.keep, compile_s)
+            print(json.dumps(line), flush=True)
+    return 0
+
+
+def run_one(gen, config, devices, workers, keep, compile_s) -> dict:
+    """One generation into a temporary directory (or `keep`); the JSON line's fields."""
+    import jax
+    compile_s["total"] = compile_s["backend"] = 0.0
+    root = keep or tempfile.mkdtemp(prefix="mfjax-bench-gen-")
+    if keep:
+        root = os.path.join(keep, f"d{len(devices)}-b{config.batch}")
     load0 = os.getloadavg()
     try:
         t0 = time.time()
-        summary = gen.generate_dataset(config, root, workers=workers, progress=False)
+        summary = gen.generate_dataset(config, root, workers=workers, progress=False,
+                                       devices=devices)
         manifest = gen.finalize_dataset(config, root, wait_timeout=0)
         wall = time.time() - t0
         size = sum(os.path.getsize(os.path.join(d, f)) for d, _, fs in os.walk(root) for f in fs)
     finally:
-        if not args.keep:
+        if not keep:
             shutil.rmtree(root, ignore_errors=True)
     n = summary["made"]
     st = summary["stats"]
     run_s = max(wall - compile_s["total"], 1e-9)
-    rate = n / max(wall, 1e-9)
-    print(json.dumps({
+    garments = config.to_json()["garments"]
+    return {
         "bench": "gen_data",
         "device_kind": devices[0].device_kind, "platform": devices[0].platform,
         "num_devices": len(devices), "jax": jax.__version__,
-        "garments": garments, "num_garments": sum(garments.values()),
-        "resolution": args.resolution, "batch": args.batch, "variants": args.variants,
-        "frames_per_stage": args.frames + 1, "steps_per_frame": args.steps_per_frame,
+        "garments": {c: n_ for c, n_ in garments.items() if n_},
+        "num_garments": sum(garments.values()),
+        "resolution": config.resolution, "batch": config.batch, "variants": config.variants,
+        "frames_per_stage": config.frames + 1, "steps_per_frame": config.steps_per_frame,
         "shards": summary["to_do"], "trajectories": n, "records_in_manifest": manifest["num_records"],
         "success": st["success"], "unstable": st["unstable"],
         "dropped_nonfinite": st["dropped_nonfinite"], "capacity_retries": st["retries"],
         "wall_s": round(wall, 2), "compile_s": round(compile_s["total"], 2),
         "backend_compile_s": round(compile_s["backend"], 2),
-        "trajectories_per_s": round(rate, 3),
+        "trajectories_per_s": round(n / max(wall, 1e-9), 3),
         "trajectories_per_s_excl_compile": round(n / run_s, 3),
         "timings_s": {k: round(v, 2) for k, v in summary["timings"].items()},
         "paper_size_estimate_s": round(compile_s["total"] + PAPER_TRAJECTORIES * run_s / max(n, 1), 1),
@@ -113,8 +151,7 @@ def main(argv=None) -> int:
         "workers": workers, "cpu_count": os.cpu_count(),
         "load_avg_before": [round(x, 2) for x in load0],
         "load_avg_after": [round(x, 2) for x in os.getloadavg()],
-    }), flush=True)
-    return 0
+    }
 
 
 if __name__ == "__main__":

@@ -18,6 +18,8 @@ manifest once every shard is there:
       --num-processes P --process-id I
 
 (or the environment variables MFJAX_COORDINATOR, MFJAX_NUM_PROCESSES, MFJAX_PROCESS_ID).
+`--coordinator none` runs the processes as independent jobs (no `jax.distributed`) that
+meet only through the shared directory. The bytes do not depend on P or on the devices.
 """
 
 from __future__ import annotations
@@ -57,7 +59,8 @@ def parse_args(argv=None):
     p.add_argument("--max-shards", type=int, default=None,
                    help="stop after this many new shards (no manifest; for benchmarks)")
     p.add_argument("--coordinator", default=os.environ.get("MFJAX_COORDINATOR"),
-                   help="HOST:PORT of process 0, for a multi-process run")
+                   help="HOST:PORT of process 0's jax.distributed service, for a multi-process "
+                        "run ('none': independent processes, no jax.distributed)")
     p.add_argument("--num-processes", type=int,
                    default=int(os.environ.get("MFJAX_NUM_PROCESSES", "1")))
     p.add_argument("--process-id", type=int, default=int(os.environ.get("MFJAX_PROCESS_ID", "0")))
@@ -138,10 +141,13 @@ def main(argv=None) -> int:
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     if args.num_processes > 1:
         if not args.coordinator:
-            print("gen_data: --num-processes > 1 needs --coordinator HOST:PORT", file=sys.stderr)
+            print("gen_data: --num-processes > 1 needs --coordinator HOST:PORT (or 'none' for "
+                  "independent jobs that meet only through the shared directory)", file=sys.stderr)
             return 2
-        jax.distributed.initialize(coordinator_address=args.coordinator,
-                                   num_processes=args.num_processes, process_id=args.process_id)
+        if args.coordinator.lower() != "none":
+            jax.distributed.initialize(coordinator_address=args.coordinator,
+                                       num_processes=args.num_processes,
+                                       process_id=args.process_id)
 
     from mfjax.folding import generate as gen
 

@@ -151,7 +151,7 @@ def test_deleted_shard_is_regenerated_byte_identical(base, tmp_path, cache_dir):
     shutil.rmtree(res / "shards" / "00002")
     os.remove(res / "manifest.json")
     os.makedirs(res / "shards" / ".tmp-00003-99999")  # the leftover of a killed write
-    stdout, _ = _run(res, cache_dir)
+    stdout, _ = _run(res, cache_dir, "--workers", "1")  # host work in a spawned worker
     lines = _json_lines(stdout)
     assert lines[1]["shards_made"] == 1  # only the missing shard
     assert_identical(path, res)

@@ -621,6 +621,32 @@ def _make_pool(workers: int):
                 os.environ[k] = v
 
 
+class _LineProgress:
+    """tqdm's subset the driver uses, as one stderr line per update (no tqdm installed)."""
+
+    def __init__(self, total: int, initial: int, desc: str):
+        import time
+        self.total, self.n, self.initial, self.desc = total, initial, initial, desc
+        self.t0, self.postfix = time.time(), {}
+
+    def update(self, k: int):
+        import sys
+        import time
+        self.n += k
+        dt = time.time() - self.t0
+        rate = (self.n - self.initial) / max(dt, 1e-9)
+        eta = (self.total - self.n) / rate if rate > 0 else float("inf")
+        post = " ".join(f"{a}={b}" for a, b in self.postfix.items())
+        print(f"{self.desc}: {self.n}/{self.total} traj, {rate:.2f} traj/s, elapsed {dt:.0f} s, "
+              f"ETA {eta:.0f} s {post}", file=sys.stderr, flush=True)
+
+    def set_postfix(self, **kw):
+        self.postfix = kw
+
+    def close(self):
+        pass
+
+
 def generate_dataset(config: GenConfig, root: str, *, sim_params: sim.SimParams | None = None,
                      process_index: int = 0, process_count: int = 1, workers: int = 0,
                      max_shards: int | None = None, progress: bool = True,
@@ -658,9 +684,14 @@ def generate_dataset(config: GenConfig, root: str, *, sim_params: sim.SimParams 
     timings = {"prepare_wait_s": 0.0, "fold_s": 0.0, "finish_wait_s": 0.0}
     bar = None
     if progress:
-        from tqdm import tqdm
-        bar = tqdm(total=total, initial=done_before, unit="traj", dynamic_ncols=True,
-                   desc=f"gen[{process_index}/{process_count}]" if process_count > 1 else "gen")
+        desc = f"gen[{process_index}/{process_count}]" if process_count > 1 else "gen"
+        try:
+            from tqdm import tqdm
+        except ImportError:  # a bare accelerator box: a plain line per shard instead
+            bar = _LineProgress(total, done_before, desc)
+        else:
+            bar = tqdm(total=total, initial=done_before, unit="traj", dynamic_ncols=True,
+                       desc=desc)
     t0 = time.time()
     pool = _make_pool(int(workers))
     try:
