@@ -142,15 +142,6 @@ def mjx_kinematics(arm: Arm, q: jax.Array) -> mjx.Data:
     return mjx.kinematics(arm.model, d)
 
 
-def _quat_to_mat(w):
-    a, b, c, d = w[..., 0], w[..., 1], w[..., 2], w[..., 3]
-    return jnp.stack([
-        jnp.stack([a * a + b * b - c * c - d * d, 2 * (b * c - a * d), 2 * (b * d + a * c)], -1),
-        jnp.stack([2 * (b * c + a * d), a * a - b * b + c * c - d * d, 2 * (c * d - a * b)], -1),
-        jnp.stack([2 * (b * d - a * c), 2 * (c * d + a * b), a * a - b * b - c * c + d * d], -1),
-    ], -2)
-
-
 def _axis_angle(axis, angle):
     x, y, z = axis[0], axis[1], axis[2]
     c, s = jnp.cos(angle), jnp.sin(angle)
@@ -174,33 +165,40 @@ class Frames:
     geom_rot: jax.Array
 
 
-def frames(arm: Arm, q: jax.Array) -> Frames:
-    """Forward kinematics of the arm's tree at joint angles q [6] (fingers open), from the
-    MJX model's arrays (body_pos/quat, jnt_axis/pos, site and geom offsets).
+def _np_quat_to_mat(w):
+    out = np.zeros(9)
+    mujoco.mju_quat2Mat(out, np.asarray(w, np.float64))
+    return out.reshape(3, 3)
 
-    The same numbers as `mjx.kinematics` for this model (tested), written for a tree of
-    bodies with at most one hinge or slide joint each, which compiles ~20x smaller: IK
-    differentiates it every iteration.
+
+def frames(arm: Arm, q: jax.Array) -> Frames:
+    """Forward kinematics of the arm's tree at joint angles q [6] (fingers open).
+
+    The same numbers as `mjx.kinematics` / MuJoCo's mj_kinematics for this model
+    (tested), for a tree of bodies with at most one hinge or slide joint each. The fixed
+    offsets (body, joint, site and geom placements of `arm.mj_model`) are constants,
+    so the program is ~20x smaller than `mjx.kinematics`'s: IK differentiates it every
+    iteration.
     """
-    m = arm.mj_model  # static structure (parents, joint types) from the C model
-    mx = arm.model
+    m = arm.mj_model
     qpos = jnp.zeros(arm.nq, jnp.float32).at[:NUM_JOINTS].set(q.astype(jnp.float32))
     pos = [jnp.zeros(3)]
     rot = [jnp.eye(3)]
     for b in range(1, m.nbody):
         par = int(m.body_parentid[b])
-        p = pos[par] + rot[par] @ mx.body_pos[b]
-        r = rot[par] @ _quat_to_mat(mx.body_quat[b])
+        p = pos[par] + rot[par] @ jnp.asarray(m.body_pos[b], jnp.float32)
+        r = rot[par] @ jnp.asarray(_np_quat_to_mat(m.body_quat[b]), jnp.float32)
         if m.body_jntnum[b] == 1:
             j = int(m.body_jntadr[b])
             qj = qpos[int(m.jnt_qposadr[j])]
-            anchor = p + r @ mx.jnt_pos[j]
+            jpos = jnp.asarray(m.jnt_pos[j], jnp.float32)
+            axis = jnp.asarray(m.jnt_axis[j], jnp.float32)
             if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE:
-                rj = _axis_angle(mx.jnt_axis[j], qj)
-                p = anchor + r @ (rj @ (-mx.jnt_pos[j]))
+                rj = _axis_angle(axis, qj)
+                p = p + r @ (jpos - rj @ jpos)
                 r = r @ rj
             elif m.jnt_type[j] == mujoco.mjtJoint.mjJNT_SLIDE:
-                p = p + r @ (mx.jnt_axis[j] * qj)
+                p = p + r @ (axis * qj)
             else:
                 raise ValueError(f"frames: body {b} has an unsupported joint type")
         elif m.body_jntnum[b] > 1:
@@ -209,11 +207,12 @@ def frames(arm: Arm, q: jax.Array) -> Frames:
         rot.append(r)
     bp, br = jnp.stack(pos), jnp.stack(rot)
     sb, gb = np.asarray(m.site_bodyid), np.asarray(m.geom_bodyid)
-    sp = bp[sb] + jnp.einsum("nij,nj->ni", br[sb], mx.site_pos)
-    sr = br[sb] @ _quat_to_mat(mx.site_quat)
-    gp = bp[gb] + jnp.einsum("nij,nj->ni", br[gb], mx.geom_pos)
-    gr = br[gb] @ _quat_to_mat(mx.geom_quat)
-    return Frames(body_pos=bp, body_rot=br, site_pos=sp, site_rot=sr, geom_pos=gp, geom_rot=gr)
+    site_r = jnp.asarray(np.stack([_np_quat_to_mat(w) for w in m.site_quat]), jnp.float32)
+    geom_r = jnp.asarray(np.stack([_np_quat_to_mat(w) for w in m.geom_quat]), jnp.float32)
+    sp = bp[sb] + jnp.einsum("nij,nj->ni", br[sb], jnp.asarray(m.site_pos, jnp.float32))
+    gp = bp[gb] + jnp.einsum("nij,nj->ni", br[gb], jnp.asarray(m.geom_pos, jnp.float32))
+    return Frames(body_pos=bp, body_rot=br, site_pos=sp, site_rot=br[sb] @ site_r,
+                  geom_pos=gp, geom_rot=br[gb] @ geom_r)
 
 
 def fingertip_pose(arm: Arm, mount: Mount, q: jax.Array) -> tuple[jax.Array, jax.Array]:
