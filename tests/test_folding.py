@@ -58,8 +58,12 @@ def test_sleeve_plan_grasps_the_cuff_and_lands_on_the_torso(tops):
         for side in ("left", "right"):
             plan = plan_stage("short-sleeve", side, x, _kp(g))
             cuff = g.vertices[g.keypoints[f"{side}_cuff"]]
+            hem = g.vertices[g.keypoints[f"{side}_hem"]]
             np.testing.assert_allclose(plan.grasp_points[0], cuff, atol=1e-6)
-            assert bool(plan.active[0]) and not bool(plan.active[1])
+            np.testing.assert_allclose(plan.grasp_points[1], hem, atol=1e-6)
+            assert bool(jnp.all(plan.active))
+            # The hem corner is mirrored across a vertical line: same y, crosses the line.
+            np.testing.assert_allclose(plan.targets[1, 1], hem[1], atol=1e-6)
             t = np.asarray(plan.targets[0])
             la, ra = g.vertices[g.keypoints["left_armpit"]], g.vertices[g.keypoints["right_armpit"]]
             assert la[0] < t[0] < ra[0], (side, t, la, ra)
@@ -70,17 +74,27 @@ def test_sleeve_plan_grasps_the_cuff_and_lands_on_the_torso(tops):
             assert (t[0] - la[0] if side == "left" else ra[0] - t[0]) > 0
 
 
-def test_bottom_up_plan_reflects_the_hem_across_the_middle(tops):
+def test_bottom_up_plan_reflects_the_bottom_edge_across_the_middle(tops):
     g = tops[0]
     x = jnp.asarray(g.vertices)
     plan = plan_stage("short-sleeve", "bottom-up", x, _kp(g))
-    hem = g.vertices[[g.keypoints["left_hem"], g.keypoints["right_hem"]]]
-    top_y = 0.5 * (g.vertices[g.keypoints["left_shoulder"]][1] + g.vertices[g.keypoints["right_shoulder"]][1])
-    fold_y = 0.5 * (hem[:, 1].mean() + top_y)
-    np.testing.assert_allclose(plan.grasp_points, hem, atol=1e-6)
-    np.testing.assert_allclose(plan.targets[:, 1], 2 * fold_y - hem[:, 1], atol=1e-5)
-    np.testing.assert_allclose(plan.targets[:, 0], hem[:, 0], atol=1e-6)
+    v = g.vertices
+    y_lo, y_hi = v[:, 1].min(), v[:, 1].max()
+    fold_y = 0.5 * (y_lo + y_hi)
+    gp = np.asarray(plan.grasp_points)
+    # Grasps on the bottom edge, near its two ends, left one first.
+    assert np.all(gp[:, 1] < y_lo + 0.04)
+    band = v[v[:, 1] < y_lo + 0.04]
+    assert abs(gp[0, 0] - band[:, 0].min()) < 0.06 and abs(gp[1, 0] - band[:, 0].max()) < 0.06
+    np.testing.assert_allclose(plan.targets[:, 1], 2 * fold_y - gp[:, 1], atol=1e-5)
+    np.testing.assert_allclose(plan.targets[:, 0], gp[:, 0], atol=1e-6)
     assert bool(jnp.all(plan.active))
+    # Padding vertices (vertex_mask False) are ignored.
+    far = jnp.concatenate([x, jnp.array([[0.0, -5.0, 0.0]])])
+    kp = _kp(g)
+    masked = plan_stage("short-sleeve", "bottom-up", far, kp,
+                        jnp.concatenate([jnp.ones(len(v), bool), jnp.zeros(1, bool)]))
+    np.testing.assert_allclose(masked.grasp_points, plan.grasp_points, atol=1e-6)
 
 
 def test_pants_leg_plan_mirrors_across_the_crotch():
@@ -94,7 +108,7 @@ def test_pants_leg_plan_mirrors_across_the_crotch():
 
 
 def test_stage_validation():
-    assert num_grippers("short-sleeve", "left") == 1
+    assert num_grippers("short-sleeve", "left") == 2
     assert num_grippers("short-sleeve", "bottom-up") == 2
     assert num_grippers("pants", "left") == 2
     with pytest.raises(ValueError, match="no fold stage"):

@@ -5,11 +5,13 @@ its keypoint vertex ids, so a batch of garments of one category folds as
 `jit(vmap(...))`. Category and stage are Python strings (static): they pick the geometry.
 
 Geometry (the garment frame of `mfjax.garments.garment`: its left at -x, hem at -y):
-  * sleeve stages ("left"/"right" of tops): one gripper takes the cuff and lays it across
-    the line through the armpit and the shoulder (the sleeve's seam to the body), clamped
-    inside the torso so a long sleeve ends on the torso, not beyond it;
-  * "bottom-up": two grippers take the two lowest corner keypoints and reflect them across
-    the horizontal line half-way between the bottom and the top of the garment;
+  * sleeve stages ("left"/"right" of tops): the side of the garment (sleeve and torso
+    side) is folded in over a vertical line inside the armpit; one gripper takes the cuff,
+    the other the hem corner; the cuff is clamped onto the torso so a long sleeve ends on
+    it, not beyond it;
+  * "bottom-up": two grippers take the two ends of the current bottom edge (through all
+    layers) and reflect them across the horizontal line half-way between the current
+    bottom and top of the garment;
   * pants "left"/"right": two grippers take the leg's outer cuff and waist corner and
     reflect them across the vertical line through the crotch (one leg onto the other).
 """
@@ -23,6 +25,10 @@ from flax import struct
 from mfjax.folding.stages import check_stage, num_grippers
 
 NUM_GRIPPERS = 2
+# Sleeve stages fold the side in over a line this fraction of the armpit width inside.
+SIDE_FOLD_FRACTION = 0.28
+BOTTOM_BAND = 0.04   # m: the vertices this close to the lowest one form the bottom edge
+CORNER_INSET = 0.03  # m: bottom-up grasps this far in from the ends of the bottom edge
 
 
 @struct.dataclass
@@ -78,7 +84,7 @@ def _kp(positions, keypoints, name):
     return positions[keypoints[name]]
 
 
-def plan_stage(category: str, side: str, positions, keypoints) -> FoldPlan:
+def plan_stage(category: str, side: str, positions, keypoints, vertex_mask=None) -> FoldPlan:
     """The heuristic grasps of one stage from the garment's current state.
 
     Args:
@@ -86,65 +92,79 @@ def plan_stage(category: str, side: str, positions, keypoints) -> FoldPlan:
       positions: float32 [V, 3] current vertex positions.
       keypoints: dict name -> int32 scalar vertex id (`Garment.keypoints`, as arrays to
         vmap over garments).
+      vertex_mask: bool [V], the real (not padding) vertices; default all.
     Returns:
       FoldPlan with grasp points and targets in world coordinates.
     """
     check_stage(category, side)
     kp = lambda n: _kp(positions, keypoints, n)  # noqa: E731
-    zero = jnp.zeros(3, positions.dtype)
+    if vertex_mask is None:
+        vertex_mask = jnp.ones(positions.shape[0], bool)
+    if side == "bottom-up":
+        return _plan_bottom_up(positions, vertex_mask)
     if category == "pants":
         return _plan_pants(side, kp)
-    if side == "bottom-up":
-        lo_l, lo_r = kp("left_hem"), kp("right_hem")
-        top_y = 0.5 * (kp("left_shoulder")[1] + kp("right_shoulder")[1])
-        return _plan_bottom_up(lo_l, lo_r, top_y)
-    # Sleeve of a top (short- or long-sleeve).
+    # Sleeve stage of a top: fold the side (sleeve and the side of the torso) in over a
+    # vertical line `SIDE_FOLD_FRACTION` of the armpit-to-armpit width inside the armpit.
+    # One gripper takes the cuff, the other the hem corner of that side.
     s = side
     o = "right" if s == "left" else "left"
-    cuff = kp(f"{s}_cuff")
-    armpit, shoulder = kp(f"{s}_armpit"), kp(f"{s}_shoulder")
-    target = _reflect_across_line(cuff, armpit, shoulder)
-    # Keep the cuff on the torso: between the armpits, above the hem, below the shoulders.
-    a_s, a_o = armpit, kp(f"{o}_armpit")
-    lo_x, hi_x = jnp.minimum(a_s[0], a_o[0]), jnp.maximum(a_s[0], a_o[0])
-    inset = 0.12 * (hi_x - lo_x)
+    sign = 1.0 if s == "left" else -1.0  # direction from this side towards the middle
+    cuff, hem = kp(f"{s}_cuff"), kp(f"{s}_hem")
+    a_s, a_o = kp(f"{s}_armpit"), kp(f"{o}_armpit")
+    width = jnp.abs(a_o[0] - a_s[0])
+    fold_x = a_s[0] + sign * SIDE_FOLD_FRACTION * width
+    line_a = jnp.stack([fold_x, 0.0, 0.0]).astype(positions.dtype)
+    line_b = line_a + jnp.array([0.0, 1.0, 0.0], positions.dtype)
+    hem_target = _reflect_across_line(hem, line_a, line_b)
+    cuff_target = _reflect_across_line(cuff, line_a, line_b)
+    # Keep the cuff on the torso: a long sleeve reflected across the line would stick out
+    # beyond the other side; clamp it between the fold line and the other armpit.
+    lo_x, hi_x = jnp.minimum(fold_x, a_o[0]), jnp.maximum(fold_x, a_o[0])
+    inset = 0.1 * width
     hem_y = 0.5 * (kp("left_hem")[1] + kp("right_hem")[1])
     top_y = jnp.minimum(kp("left_shoulder")[1], kp("right_shoulder")[1])
     span = top_y - hem_y
-    tx = jnp.clip(target[0], lo_x + inset, hi_x - inset)
-    ty = jnp.clip(target[1], hem_y + 0.1 * span, top_y - 0.1 * span)
-    target = jnp.stack([tx, ty, target[2]])
+    tx = jnp.clip(cuff_target[0], lo_x + inset, hi_x - inset)
+    ty = jnp.clip(cuff_target[1], hem_y + 0.1 * span, top_y - 0.05 * span)
+    cuff_target = jnp.stack([tx, ty, cuff_target[2]])
     return FoldPlan(
-        grasp_points=jnp.stack([cuff, zero]),
-        targets=jnp.stack([target, zero]),
-        active=jnp.array([True, False]),
+        grasp_points=jnp.stack([cuff, hem]),
+        targets=jnp.stack([cuff_target, hem_target]),
+        active=jnp.array([True, True]),
     )
 
 
-def _plan_bottom_up(lo_l, lo_r, top_y) -> FoldPlan:
-    bottom_y = 0.5 * (lo_l[1] + lo_r[1])
-    fold_y = 0.5 * (bottom_y + top_y)
-    grasp = jnp.stack([lo_l, lo_r])
-    # Pull the corners slightly inwards so the grippers take cloth, not the corner tip.
+def _plan_bottom_up(positions, vertex_mask) -> FoldPlan:
+    """Fold the garment's current bottom edge up onto its top half.
+
+    Works on whatever the earlier stages left: the grippers take the two ends of the
+    current bottom edge (the lowest band of vertices, inset from its ends) at the middle
+    of the stack's height, so they hold every layer there, and reflect them across the
+    horizontal line half-way between the current bottom and top.
+    """
+    x, y = positions[:, 0], positions[:, 1]
+    big = jnp.asarray(1e3, positions.dtype)
+    y_lo = jnp.min(jnp.where(vertex_mask, y, big))
+    y_hi = jnp.max(jnp.where(vertex_mask, y, -big))
+    band = vertex_mask & (y < y_lo + BOTTOM_BAND)
+    x_l = jnp.min(jnp.where(band, x, big)) + CORNER_INSET
+    x_r = jnp.max(jnp.where(band, x, -big)) - CORNER_INSET
+    fold_y = 0.5 * (y_lo + y_hi)
+
+    def corner(cx):
+        d2 = (x - cx) ** 2 + (y - y_lo) ** 2
+        i = jnp.argmin(jnp.where(band, d2, big))
+        p = positions[i]
+        top = _stack_height(positions, p[:2], 0.025)
+        return jnp.stack([p[0], p[1], 0.5 * top])
+
+    grasp = jnp.stack([corner(x_l), corner(x_r)])
     target = grasp.at[:, 1].set(2.0 * fold_y - grasp[:, 1])
     return FoldPlan(grasp_points=grasp, targets=target, active=jnp.array([True, True]))
 
 
 def _plan_pants(side, kp) -> FoldPlan:
-    if side == "bottom-up":
-        # The outer cuffs of whichever legs lie where: take the lowest outer cuff points.
-        l, r = kp("left_cuff_outer"), kp("right_cuff_outer")
-        li, ri = kp("left_cuff_inner"), kp("right_cuff_inner")
-        top_y = 0.5 * (kp("left_waist")[1] + kp("right_waist")[1])
-        # After a leg fold both legs lie stacked: grasp the stack's two cuff corners
-        # (top layer); before it, the two outer cuffs.
-        stacked = jnp.abs(l[0] - r[0]) < 0.5 * jnp.abs(li[0] - l[0]) + 0.05
-        left_pt = jnp.where(stacked, jnp.where(l[2] > r[2], l, r), l)
-        right_pt = jnp.where(stacked, jnp.where(l[2] > r[2], li, ri), r)
-        pts = jnp.stack([left_pt, right_pt])
-        order = jnp.argsort(pts[:, 0])
-        pts = pts[order]
-        return _plan_bottom_up(pts[0], pts[1], top_y)
     s = side
     crotch = kp("crotch")
     a = crotch

@@ -59,7 +59,7 @@ def fold_stage(model: sim.ClothModel, state: sim.ClothState, keypoints, category
       (new state, StageResult).
     """
     x0 = state.positions
-    plan = plan_stage(category, side, x0, keypoints)
+    plan = plan_stage(category, side, x0, keypoints, model.vertex_mask)
     pos, on = stage_controls(plan, x0, timing, model.params.dt)
     controls = sim.Control(gripper_pos=pos, gripper_on=on)
     state, frames = sim.rollout(model, state, controls, timing.steps_per_frame, self_collision)

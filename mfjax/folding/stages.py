@@ -43,12 +43,12 @@ SEQUENCES: dict[str, tuple[tuple[str, ...], ...]] = {
     "pants": (("left", "bottom-up"), ("right", "bottom-up")),
 }
 
-# Stages that use two grippers (the bottom-up folds and the pants' leg folds).
 def num_grippers(category: str, side: str) -> int:
+    """Grippers a stage uses: every heuristic stage uses two (see `mfjax.folding.plans`:
+    the side folds of tops take the cuff and the hem corner, the pants' leg folds the cuff
+    and the waist corner, the bottom-up folds the two bottom corners)."""
     check_stage(category, side)
-    if side == "bottom-up" or category == "pants":
-        return 2
-    return 1
+    return 2
 
 
 def task_id(category: str, side: str) -> str:
