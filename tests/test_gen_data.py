@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 
 from experiments import gen_data
+from mfjax import sim
 from mfjax.dataset import TrajectoryDataset, load_manifest
 from mfjax.folding import generate as gen
 from mfjax.language import all_phrasings
@@ -247,13 +248,14 @@ def test_record_contents_are_sensible(base):
             # Frame 0 is the garment at rest (layers pushed apart by < the collision distance).
             d = np.linalg.norm(traj[j, 0] - g.vertices[ids], axis=-1)
             assert d.max() < 0.013 and np.median(d) < 2e-3, (d.max(), np.median(d))
-            # Each active gripper starts on the vertex it takes first (its keypoint, nearest
-            # first), and ends where the path of the stage ends.
+            # Each active gripper starts on the cloth: the vertex it takes first (nearest
+            # first) lies within the grasp radius (plus the layer separation at init).
+            radius = float(sim.SimParams().grasp_radius) + 0.013
             for k in np.nonzero(active)[0]:
                 start = r["grasp_paths"][j, k, 0]
-                assert np.linalg.norm(start - g.vertices[gids[k, 0]]) < 0.013
-                kp = {g.keypoints[n] for n in g.keypoints}
-                assert int(gids[k, 0]) in kp
+                assert np.linalg.norm(start - g.vertices[gids[k, 0]]) < radius
+                near = np.linalg.norm(g.vertices[gids[k][gids[k] >= 0]] - start, axis=-1)
+                assert np.all(near < radius) and np.all(np.diff(near) > -0.013)
     # Stages of one garment chain: stage s starts where stage s - 1 ended.
     pants = [j for j in range(len(ds)) if str(r["category"][j]) == "pants"]
     by_garment = {}
