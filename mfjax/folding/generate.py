@@ -288,9 +288,13 @@ def prepare_shard(config: GenConfig, spec: ShardSpec, params: np.ndarray | None 
 # ----------------------------------------------------------------------------- device
 
 def _stage_inputs(model, state, keypoints, category: str, side: str, timing: FoldTiming):
-    """One garment's stage plan: controls [T, 2, 3] / [T, 2], grasp ids [2, K], active [2]."""
+    """One garment's stage plan: controls [T, 2, 3] / [T, 2], grasp ids [2, K], active [2].
+
+    The first half of `program.fold_stage` (the rollout, shared by every category and
+    side, is compiled apart; see `_rollout_fn`); keep the two in step.
+    """
     x0 = state.positions
-    plan = plan_stage(category, side, x0, keypoints)
+    plan = plan_stage(category, side, x0, keypoints, model.vertex_mask)
     pos, on = stage_controls(plan, x0, timing, model.params.dt)
     ids = jax.vmap(lambda p: grasp_set(x0, model.vertex_mask, p, model.params.grasp_radius))(
         plan.grasp_points)
