@@ -47,6 +47,9 @@ def parse_args(argv=None):
     p.add_argument("--seed", type=int, default=1234)
     p.add_argument("--resolution", type=int, default=2000)
     p.add_argument("--no-ablations", action="store_true")
+    p.add_argument("--embeddings", help=".npz of precomputed text embeddings (machines without "
+                   "the MiniLM weights); Table II then needs the real encoder and is skipped "
+                   "when it is missing")
     return p.parse_args(argv)
 
 
@@ -106,8 +109,19 @@ def main(argv=None) -> int:
     from mfjax import metrics, render
     from mfjax.control import episode
     from mfjax.control.closed_loop import LoopConfig
-    from mfjax.language import InstructionError, sample_instruction, stages_for
+    from mfjax.language import InstructionError, match_instruction, sample_instruction, stages_for
     from tqdm import tqdm
+
+    encoder = None
+    if args.embeddings:
+        from mfjax.training.cvae import EmbeddingTable
+        encoder = EmbeddingTable(args.embeddings)
+    try:  # Table II matches free text: it needs the real sentence encoder.
+        from mfjax.language import default_encoder
+        text_encoder = default_encoder()
+    except (ValueError, ImportError, OSError) as e:
+        text_encoder = None
+        print(f"Table II skipped: {e}", file=sys.stderr)
 
     cats = [c for c in args.categories.split(",") if c]
     n = args.garments or (2 if args.quick else 50)
@@ -121,10 +135,11 @@ def main(argv=None) -> int:
     finals, titles = [], []
     t0 = time.time()
 
-    def run(garments, category, instruction, cfg_kw, tag, oracle_finals=None):
-        stages = episode.plan_stages(instruction, category)
+    def run(garments, category, task_ids, cfg_kw, tag, oracle_finals=None, instruction=None):
+        stages = episode.stages_from_tasks(task_ids, encoder or text_encoder)
         config = LoopConfig(**cfg_kw).validate()
         rows = []
+        t_run = time.time()
         for s in range(0, len(garments), args.batch):
             chunk = garments[s:s + args.batch]
             out = episode.run_closed_loop(planner, chunk, stages, seed=args.seed + s, config=config)
@@ -132,7 +147,7 @@ def main(argv=None) -> int:
                 ref = None if oracle_finals is None else oracle_finals[g.name]
                 r = episode.score(category, g, out["final"][b], ref)
                 r.update(garment=g.name, category=category, table=tag, instruction=instruction,
-                         task_ids=stages.task_ids)
+                         task_ids=stages.task_ids, seconds=round(time.time() - t_run, 2))
                 episodes.write(json.dumps(r) + "\n")
                 rows.append(r)
                 if tag == "I-held-out" and b == 0:
@@ -149,27 +164,41 @@ def main(argv=None) -> int:
         oracle_finals = {g.name: oracle["final"][b] for b, g in enumerate(held)}
         orows = [episode.score(c, g, oracle["final"][b]) for b, g in enumerate(held)]
         table1.append({"category": c, "set": "oracle (heuristic)", **summarize(orows)})
-        rows = run(held, c, default_text[c], ABLATIONS["Ours (re-plan every 10 frames)"],
-                   "I-held-out", oracle_finals)
+        plan = list(stages_for(c))
+        rows = run(held, c, plan, ABLATIONS["Ours (re-plan every 10 frames)"],
+                   "I-held-out", oracle_finals, default_text[c])
+        by_garment = {r["garment"]: r for r in rows}
         table1.append({"category": c, "set": "held-out garments", **summarize(rows),
                        "iou_with_oracle": rate([r["iou"] for r in rows])})
         zs = zero_shot_garments(args, c, n)
         if zs:
-            rows = run(zs, c, default_text[c], ABLATIONS["Ours (re-plan every 10 frames)"], "I-zero-shot")
+            rows = run(zs, c, plan, ABLATIONS["Ours (re-plan every 10 frames)"], "I-zero-shot")
             table1.append({"category": c, "set": "zero-shot (out-of-range shapes)", **summarize(rows)})
-        # Table II: the same garments, instructions phrased with seen vs unseen templates.
-        for split in ("seen", "unseen"):
-            rows = []
+        # Table II: the same garments, the instruction phrased with seen vs unseen
+        # templates. The fold is a deterministic function of (garment, seed, matched
+        # stages), so a garment whose instruction matches the default stages reuses its
+        # Table I episode; another match is folded as matched; a refusal is a failure.
+        for split in ("seen", "unseen") if text_encoder is not None else ():
+            rows, matched = [], 0
             for j, g in enumerate(held):
-                text = ", then ".join(sample_instruction(t, args.seed + j, split) for t in stages_for(c))
+                text = ", then ".join(sample_instruction(t, args.seed + j, split)
+                                      for t in stages_for(c))
                 try:
-                    rows += run([g], c, text, ABLATIONS["Ours (re-plan every 10 frames)"], f"II-{split}")
+                    m = match_instruction(text, category=c, encoder=text_encoder)
                 except InstructionError as e:
                     rows.append({"rectangularity": 0.0, "area_ratio": 1.0, "success": False,
                                  "error": str(e)})
-            table2.append({"category": c, "phrasing": split, **summarize(rows)})
+                    continue
+                if list(m.task_ids) == plan:
+                    matched += 1
+                    rows.append(by_garment[g.name])
+                else:
+                    rows += run([g], c, list(m.task_ids), ABLATIONS["Ours (re-plan every 10 frames)"],
+                                f"II-{split}", None, text)
+            table2.append({"category": c, "phrasing": split, "matched_default_plan": matched,
+                           **summarize(rows)})
         for name, kw in ablations.items():
-            rows = run(held, c, default_text[c], kw, f"III-{name}")
+            rows = run(held, c, plan, kw, f"III-{name}")
             table3.append({"category": c, "method": name, **summarize(rows)})
     if args.meshes:
         from mfjax.garments import load_garment
@@ -179,7 +208,7 @@ def main(argv=None) -> int:
             except ValueError as e:
                 print(f"skip {fn}: {e}", file=sys.stderr)
                 continue
-            rows = run([g], g.category, default_text[g.category],
+            rows = run([g], g.category, list(stages_for(g.category)),
                        ABLATIONS["Ours (re-plan every 10 frames)"], "I-meshes")
             table1.append({"category": g.category, "set": f"mesh {fn}", **summarize(rows)})
     episodes.close()
@@ -221,7 +250,8 @@ def main(argv=None) -> int:
     text += "## Table I: categories\n\n" + md(table1, ["category", "set", "n", "rectangularity",
                                                      "area_ratio", "success", "iou_with_oracle"])
     text += "\n## Table II: seen vs unseen instruction phrasings\n\n" + md(
-        table2, ["category", "phrasing", "n", "rectangularity", "area_ratio", "success"])
+        table2, ["category", "phrasing", "n", "matched_default_plan", "rectangularity",
+                 "area_ratio", "success"]) if table2 else "\n## Table II: skipped (no sentence encoder)\n"
     if table3:
         text += "\n## Table III: ablations\n\n" + md(
             table3, ["category", "method", "n", "rectangularity", "area_ratio", "success"])

@@ -62,17 +62,24 @@ def plan_stages(instruction: str, category: str, encoder=None, complete: bool = 
     Each stage is conditioned on its canonical description (what the CVAE was trained
     with, among paraphrases). Raises `InstructionError` on nonsense or contradictions.
     """
-    from mfjax.language import canonical_description, complete_plan, match_instruction
-    from mfjax.language import default_encoder
+    from mfjax.language import complete_plan, match_instruction
 
     m = match_instruction(instruction, category=category, encoder=encoder)
     tids = list(m.task_ids)
     if complete:
         tids = complete_plan(tids, category)
+    return stages_from_tasks(tids, encoder, [float(s) for s in m.scores])
+
+
+def stages_from_tasks(task_ids: Sequence[str], encoder=None, scores=None) -> StagePlan:
+    """A StagePlan for known task ids (no matching): canonical descriptions, embedded."""
+    from mfjax.language import canonical_description, default_encoder
+
+    tids = list(task_ids)
     enc = encoder or default_encoder()
     emb = np.asarray(enc.encode([canonical_description(t) for t in tids]), np.float32)
     grippers = tuple(num_grippers(*split_task_id(t)) for t in tids)
-    return StagePlan(tids, emb, grippers, [float(s) for s in m.scores])
+    return StagePlan(tids, emb, grippers, list(scores) if scores is not None else [1.0] * len(tids))
 
 
 def observation_ids(num_vertices: int, num_points: int, seed: int) -> np.ndarray:
