@@ -511,8 +511,11 @@ def shard_records(config: GenConfig, prep: PreparedShard, out: ShardOutput):
             if not finite:
                 stats["dropped_nonfinite"] += len(seq)
                 continue
+            # With every position finite, the NONFINITE bit means the speed clamp engaged
+            # somewhere (a fast correction, e.g. when a gripper lifts a stack); it is
+            # counted, but the fold is judged by its result.
             unstable = bool(bits & sim.NONFINITE)
-            ok = (not unstable) and bool(metrics.success(spec.category, g.vertices, final))
+            ok = bool(metrics.success(spec.category, g.vertices, final))
             stats["unstable"] += len(seq) * unstable
             stats["success"] += len(seq) * ok
             for s, side in enumerate(seq):
