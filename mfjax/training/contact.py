@@ -36,6 +36,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from mfjax.training.optim import TrainState
+
 from mfjax.control import contact as contact_sel
 from mfjax.models import contact_cvae as cc
 from mfjax.training import mesh as mesh_lib
@@ -80,10 +82,6 @@ class ContactTrainConfig:
         return cls(**d)
 
 
-class TrainState(flax.struct.PyTreeNode):
-    step: jax.Array        # int32 [], steps taken
-    params: Any
-    opt_state: Any
 
 
 # --------------------------------------------------------------------------- samples

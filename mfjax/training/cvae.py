@@ -28,6 +28,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from mfjax.training.optim import TrainState
+
 from mfjax.models.trajectory_cvae import (CVAEConfig, TrajectoryCVAE, init_params,
                                           normalize, num_params, sample_trajectory)
 from mfjax.training import mesh as mesh_lib
@@ -86,10 +88,6 @@ class TrainConfig:
         return cls(**d)
 
 
-class TrainState(flax.struct.PyTreeNode):
-    step: jax.Array        # int32 [], steps taken
-    params: Any
-    opt_state: Any
 
 
 # --------------------------------------------------------------------------- augmentation

@@ -2,7 +2,19 @@
 
 from __future__ import annotations
 
+from typing import Any
+
+import flax.struct
+import jax
 import optax
+
+
+class TrainState(flax.struct.PyTreeNode):
+    """What a training loop carries (the trajectory CVAE's and the contact model's)."""
+
+    step: jax.Array        # int32 [], steps taken
+    params: Any
+    opt_state: Any
 
 
 def make_schedule(lr: float, total_steps: int, warmup_steps: int = 0,
