@@ -218,3 +218,68 @@ def test_bad_input_errors():
   m = sim.build_model(v, f)
   with pytest.raises(ValueError, match="positions"):
     sim.init(m, np.zeros((20, 3)))
+
+
+def test_edge_colouring_is_proper_with_degree_plus_one_colours():
+  from mfjax.sim.stretch import edge_colouring
+  rng = np.random.default_rng(3)
+  for _ in range(60):
+    # Dense random graphs: greedy alone often runs out of max-degree + 1 colours, so the
+    # Misra-Gries step is exercised.
+    n = int(rng.integers(6, 30))
+    e = np.argwhere(np.triu(rng.random((n, n)) < rng.uniform(0.3, 0.9), 1))
+    if len(e) == 0:
+      continue
+    deg = int(np.bincount(e.ravel(), minlength=n).max())
+    col = edge_colouring(e, n, deg + 1)
+    assert col.min() >= 0 and col.max() <= deg
+    for v in range(n):
+      at_v = col[(e[:, 0] == v) | (e[:, 1] == v)]
+      assert len(np.unique(at_v)) == len(at_v)
+  with pytest.raises(ValueError, match="colours"):
+    edge_colouring(np.array([[0, 1], [0, 2], [0, 3]]), 4, 3)
+  # The model's tables list every mesh edge exactly once per end.
+  v, f, _ = sim.two_layer_cloth(5, 4, 0.02)
+  m = sim.build_model(v, f)
+  pairs = {(i, int(m.colour_nbr[c, i])) for c in range(m.colour_nbr.shape[0])
+           for i in range(len(v)) if bool(m.colour_mask[c, i])}
+  edges = {(int(a), int(b)) for a, b in sim.mesh_edges(f)}
+  assert pairs == edges | {(b, a) for a, b in edges}
+
+
+def test_coloured_sweep_matches_sequential_numpy_projection():
+  from mfjax.sim.stretch import coloured_sweep
+  rng = np.random.default_rng(4)
+  v, f = sim.grid_cloth(5, 5, 0.02)
+  m = sim.build_model(v, f)
+  x = (v + rng.normal(0, 0.004, v.shape)).astype(np.float32)
+  w = np.asarray(m.inv_mass).copy()
+  w[[0, 7]] = 0.0                                   # two pinned vertices
+  alpha = 1e-3
+  nbr, rest, mask = (np.asarray(a) for a in (m.colour_nbr, m.colour_rest, m.colour_mask))
+  lam0 = rng.uniform(0, 1e-3, rest.shape).astype(np.float32)
+  got, lam = jax.jit(coloured_sweep)(jnp.asarray(x.T), jnp.asarray(w), m.colour_nbr,
+                                     m.colour_rest, m.colour_mask, alpha, jnp.asarray(lam0))
+  # Reference: project the edges one at a time, colour by colour (XPBD, Macklin 2016).
+  xr = x.astype(np.float64).copy()
+  lr = lam0.astype(np.float64).copy()
+  for c in range(nbr.shape[0]):
+    done = set()
+    for i in range(len(v)):
+      j = int(nbr[c, i])
+      if not mask[c, i] or (j, i) in done:
+        continue
+      done.add((i, j))
+      d = xr[j] - xr[i]
+      dist = np.linalg.norm(d)
+      if w[i] + w[j] == 0:
+        continue
+      dl = (dist - rest[c, i] - alpha * lr[c, i]) / (w[i] + w[j] + alpha)
+      lr[c, i] += dl
+      lr[c, j] += dl
+      xr[i] += w[i] * dl * d / dist
+      xr[j] -= w[j] * dl * d / dist
+  np.testing.assert_allclose(np.asarray(got).T, xr, atol=1e-6)
+  np.testing.assert_allclose(np.asarray(lam), lr, rtol=1e-4, atol=1e-9)
+  with pytest.raises(ValueError, match="stretch_solver"):
+    sim.SimParams(stretch_solver="sor").validate()

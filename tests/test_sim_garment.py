@@ -70,11 +70,13 @@ def test_sleeve_fold_ends_on_top_of_torso(tshirt):
   assert speed.mean() < 0.03 and speed.max() < 0.6
 
 
-def test_hanging_from_one_shoulder_strain(tshirt):
+@pytest.mark.parametrize("solver", ["gauss_seidel", "jacobi"])
+def test_hanging_from_one_shoulder_strain(tshirt, solver):
   g, _, _, _, params = tshirt
   # Single-layer physics only (the layers' collisions are tested above); more damping so
   # that 1.5 s of simulated time reaches a quasi-static hang.
-  model = sim.build_model(g.vertices, g.faces, params.replace(damping=4.0))
+  model = sim.build_model(g.vertices, g.faces,
+                          params.replace(damping=4.0, stretch_solver=solver))
   run = jax.jit(lambda m, s, c: sim.rollout(m, s, c, record_every=RECORD, self_collision=False))
   x0 = g.vertices[g.keypoints["left_shoulder"]]
   t = np.arange(FRAMES) / 60.0
@@ -88,11 +90,16 @@ def test_hanging_from_one_shoulder_strain(tshirt):
   s, frames = run(model, sim.init(model), sim.Control(jnp.asarray(pos), jnp.asarray(on)))
   x = np.asarray(s.positions)
   assert x[: g.num_vertices, 2].min() > 0.05                  # it hangs clear of the table
+  assert x[: g.num_vertices, 2].max() > 0.95                  # lifted by 1 m
   strain = np.asarray(sim.edge_strain(s.positions, model.edges, model.edge_list_mask,
                                       model.rest_positions))[np.asarray(model.edge_list_mask)]
-  # Measured (tethers + Jacobi, 15 substeps): mean ~0.5 %, p99 ~4 %, max ~10 %. The issue's
-  # goal (max <= 3 %) is not met yet; these bounds guard against regressions.
-  print("strain mean %.4f p99 %.4f max %.4f" % (strain.mean(), np.percentile(strain, 99), strain.max()))
-  assert strain.mean() < 0.01
-  assert np.percentile(strain, 99) < 0.06
-  assert strain.max() < 0.15
+  print(solver, "strain mean %.4f p99 %.4f max %.4f" % (
+      strain.mean(), np.percentile(strain, 99), strain.max()))
+  if solver == "gauss_seidel":
+    # The issue's bound (measured: mean 0.05 %, p99 0.8 %, max 2.5 %).
+    assert strain.max() <= 0.03
+  else:
+    # The Jacobi default (measured: mean 0.4 %, p99 4.6 %, max 10.5 %): regression guard.
+    assert strain.mean() < 0.01
+    assert np.percentile(strain, 99) < 0.06
+    assert strain.max() < 0.15

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from mfjax.sim import bending, collision, tether
+from mfjax.sim import bending, collision, stretch, tether
 from mfjax.sim.params import SimParams
 
 
@@ -39,6 +39,11 @@ class ClothModel:
     bend_nbr: int32 [V, Kb], the vertices opposite this one across a shared edge.
     bend_rest: float32 [V, Kb], rest distances of those pairs.
     bend_mask: bool [V, Kb].
+    colour_nbr: int32 [C, V], C = Ke + 1: a proper edge colouring as per-colour partner
+      tables (vertex i's edge of colour c goes to colour_nbr[c, i]; itself if none), for
+      the Gauss-Seidel stretch solver (`SimParams.stretch_solver`).
+    colour_rest: float32 [C, V], the rest lengths of those edges.
+    colour_mask: bool [C, V].
     exclude_nbr: int32 [V, Kx], vertices within two edge rings (geodesically closer than
       any colliding pair may be): self-collision skips them. -1 padding.
     edges: int32 [E, 2], each undirected edge once (for strain metrics), padding [0, 0].
@@ -63,6 +68,9 @@ class ClothModel:
   bend_nbr: jax.Array
   bend_rest: jax.Array
   bend_mask: jax.Array
+  colour_nbr: jax.Array
+  colour_rest: jax.Array
+  colour_mask: jax.Array
   exclude_nbr: jax.Array
   edges: jax.Array
   edge_list_mask: jax.Array
@@ -119,6 +127,20 @@ def _pad_lists(lists, num_rows, width, fill_self):
     out[i, :len(row)] = row
     mask[i, :len(row)] = True
   return out, mask
+
+
+def _colour_tables(edges, pos, capacity, num_colours):
+  """Per-colour partner tables [C, capacity] of a proper edge colouring (see ClothModel)."""
+  col = stretch.edge_colouring(edges, capacity, num_colours)
+  nbr = np.tile(np.arange(capacity, dtype=np.int32), (num_colours, 1))
+  rest = np.zeros((num_colours, capacity))
+  mask = np.zeros((num_colours, capacity), bool)
+  a, b = edges[:, 0], edges[:, 1]
+  length = np.linalg.norm(pos[a] - pos[b], axis=-1)
+  nbr[col, a], nbr[col, b] = b, a
+  rest[col, a] = rest[col, b] = length
+  mask[col, a] = mask[col, b] = True
+  return nbr, rest, mask
 
 
 def mesh_edges(faces: np.ndarray) -> np.ndarray:
@@ -196,6 +218,7 @@ def build_model(vertices, faces, params: SimParams | None = None, *,
   tri_nbr, tri_len, tri_mask = tether.incident_triangles(v, f, cap, triangle_valence)
   edge_rest = np.linalg.norm(pos[edge_nbr] - pos[:, None, :], axis=-1) * edge_mask
   bend_rest = np.linalg.norm(pos[bend_nbr] - pos[:, None, :], axis=-1) * bend_mask
+  colour_nbr, colour_rest, colour_mask = _colour_tables(edges, pos, cap, ke + 1)
 
   ecap = len(edges) if edge_capacity is None else int(edge_capacity)
   fcap = len(f) if face_capacity is None else int(face_capacity)
@@ -228,6 +251,7 @@ def build_model(vertices, faces, params: SimParams | None = None, *,
       num_vertices=np.asarray(nv, np.int32),
       edge_nbr=edge_nbr, edge_rest=f32(edge_rest), edge_mask=edge_mask,
       bend_nbr=bend_nbr, bend_rest=f32(bend_rest), bend_mask=bend_mask,
+      colour_nbr=colour_nbr, colour_rest=f32(colour_rest), colour_mask=colour_mask,
       exclude_nbr=exclude_nbr,
       edges=edges_p, edge_list_mask=np.arange(ecap) < len(edges),
       tri_nbr=tri_nbr, tri_len=f32(tri_len), tri_mask=tri_mask,

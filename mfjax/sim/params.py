@@ -9,14 +9,17 @@ from __future__ import annotations
 import jax.numpy as jnp
 from flax import struct
 
+STRETCH_SOLVERS = ("jacobi", "gauss_seidel")
+
 
 @struct.dataclass
 class SimParams:
   """Simulation parameters, SI units.
 
   Defaults are tuned for cotton-like two-layer garments meshed at edge lengths of about
-  1-2.5 cm: a T-shirt dropped from 10 cm settles flat in well under 1 s, and held by one
-  shoulder it hangs with a max edge strain under 3 % (see tests/test_sim.py).
+  1-2.5 cm: a T-shirt dropped from 10 cm settles flat in well under 1 s. Held by one
+  shoulder it hangs with a max edge strain under 3 % with stretch_solver="gauss_seidel"
+  (about 10 % with the default Jacobi solver; see tests/test_sim_garment.py).
 
   Attributes:
     dt: seconds per `step` (one recorded frame), e.g. 1/60.
@@ -28,6 +31,11 @@ class SimParams:
     tether_iterations: geodesic-distance sweeps per step for the tethers of held vertices
       (static; 0 disables tethers). A sweep advances the distance front by about one edge.
     contact_passes: alternating self-collision / table passes per iteration (static).
+    stretch_solver: "jacobi" (averaged Jacobi over each vertex's incident edges, the
+      default) or "gauss_seidel" (edge-coloured Gauss-Seidel sweeps; max edge strain of a
+      hanging T-shirt ~2.5 % instead of ~10 %, see tests/test_sim_garment.py) (static).
+    gauss_seidel_sweeps: coloured sweeps of the stretch constraints per iteration when
+      stretch_solver is "gauss_seidel" (static; bending stays one Jacobi pass).
     gravity: float32 [3], m/s^2.
     density: kg/m^2 of one cloth layer (cotton about 0.15-0.2).
     stretch_compliance: XPBD compliance of the edge (stretch and shear) constraints, m/N.
@@ -57,6 +65,8 @@ class SimParams:
   collision_every: int = struct.field(pytree_node=False, default=5)
   tether_iterations: int = struct.field(pytree_node=False, default=2)
   contact_passes: int = struct.field(pytree_node=False, default=1)
+  stretch_solver: str = struct.field(pytree_node=False, default="jacobi")
+  gauss_seidel_sweeps: int = struct.field(pytree_node=False, default=4)
   gravity: jnp.ndarray = struct.field(default_factory=lambda: jnp.array([0.0, 0.0, -9.81], jnp.float32))
   density: float = 0.18
   stretch_compliance: float = 0.0
@@ -79,6 +89,12 @@ class SimParams:
       raise ValueError(
           f"SimParams: substeps ({self.substeps}), iterations ({self.iterations}) and "
           f"collision_every ({self.collision_every}) must be >= 1")
+    if self.stretch_solver not in STRETCH_SOLVERS:
+      raise ValueError(f"SimParams.stretch_solver must be one of {STRETCH_SOLVERS}, got "
+                       f"{self.stretch_solver!r}")
+    if int(self.gauss_seidel_sweeps) < 1:
+      raise ValueError(f"SimParams.gauss_seidel_sweeps must be >= 1, got "
+                       f"{self.gauss_seidel_sweeps}")
     if int(self.substeps) % int(self.collision_every):
       raise ValueError(
           f"SimParams: substeps ({self.substeps}) must be divisible by collision_every "

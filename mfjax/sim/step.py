@@ -2,7 +2,8 @@
 scans steps. Pure functions for one cloth; the caller writes `jit(vmap(rollout))`.
 
 Each substep (h = dt / substeps): predict with gravity and damping-free velocity, place
-held vertices on their grippers, then `iterations` times: stretch + bending (Jacobi),
+held vertices on their grippers, then `iterations` times: stretch + bending (Jacobi; or
+stretch by `gauss_seidel_sweeps` edge-coloured Gauss-Seidel sweeps, then bending),
 self-collision (Jacobi, with layer friction), table (projection + Coulomb friction); the
 velocity is the position change over h, then damped. The self-collision neighbour list is
 rebuilt every `collision_every` substeps.
@@ -23,12 +24,24 @@ def _solve(model, x, x0, w, nbr, nbr_mask, tdist, tanchor, h, self_collision):
   om = p.relaxation
   lam_e = jnp.zeros_like(model.edge_rest)
   lam_b = jnp.zeros_like(model.bend_rest)
+  gauss_seidel = p.stretch_solver == "gauss_seidel"
+  if gauss_seidel:
+    lam_e = jnp.zeros_like(model.colour_rest)
   for _ in range(p.iterations):
-    dxe, ce, lam_e = stretch.distance_corrections(
-        x, w, model.edge_nbr, model.edge_rest, model.edge_mask, p.stretch_compliance / h**2, lam_e)
-    dxb, cb, lam_b = stretch.distance_corrections(
-        x, w, model.bend_nbr, model.bend_rest, model.bend_mask, p.bend_compliance / h**2, lam_b)
-    x = x + om * (dxe / jnp.maximum(ce, 1.0)[None] + dxb / jnp.maximum(cb, 1.0)[None])
+    if gauss_seidel:
+      for _ in range(p.gauss_seidel_sweeps):
+        x, lam_e = stretch.coloured_sweep(x, w, model.colour_nbr, model.colour_rest,
+                                          model.colour_mask, p.stretch_compliance / h**2, lam_e)
+      dxb, cb, lam_b = stretch.distance_corrections(
+          x, w, model.bend_nbr, model.bend_rest, model.bend_mask, p.bend_compliance / h**2, lam_b)
+      x = x + om * (dxb / jnp.maximum(cb, 1.0)[None])
+    else:
+      dxe, ce, lam_e = stretch.distance_corrections(
+          x, w, model.edge_nbr, model.edge_rest, model.edge_mask, p.stretch_compliance / h**2,
+          lam_e)
+      dxb, cb, lam_b = stretch.distance_corrections(
+          x, w, model.bend_nbr, model.bend_rest, model.bend_mask, p.bend_compliance / h**2, lam_b)
+      x = x + om * (dxe / jnp.maximum(ce, 1.0)[None] + dxb / jnp.maximum(cb, 1.0)[None])
     if p.tether_iterations:
       x = tether.project_tethers(x, w, tdist, tanchor)
     # Contacts are few per vertex and one side often rests on the table: sum their

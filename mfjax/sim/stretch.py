@@ -5,12 +5,19 @@ its own share of every incident constraint's correction, so the pass is one gath
 sum over the valence axis (no scatter-add; on an H100 this was 2x faster). Both ends of an
 edge compute the same Lagrange-multiplier update, so the pair's corrections are equal and
 opposite (momentum is conserved) whenever both ends have the same constraint count.
+
+`SimParams.stretch_solver="gauss_seidel"` instead sweeps the edges colour by colour
+(`coloured_sweep`, a host-computed proper edge colouring with at most valence + 1
+colours): still one gather per colour and no scatter, but each correction is applied in
+full and seen by the next colour, which converges several times faster along the long
+chains of edges that carry a hanging garment's weight.
 """
 
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 _TINY = 1e-12
 
@@ -57,3 +64,125 @@ def edge_strain(x: jax.Array, edges: jax.Array, edge_mask: jax.Array,
   cur = safe_norm(x[edges[:, 0]] - x[edges[:, 1]])
   rest = safe_norm(rest_positions[edges[:, 0]] - rest_positions[edges[:, 1]])
   return jnp.where(edge_mask, cur / rest - 1.0, 0.0)
+
+
+def edge_colouring(edges: np.ndarray, num_vertices: int, num_colours: int) -> np.ndarray:
+  """Host side: a proper edge colouring (no two edges sharing a vertex share a colour).
+
+  Greedy first (most constrained edges first); an edge that finds no colour free at both
+  ends is coloured by one Misra-Gries step (fan rotation and a cd-path flip), which
+  always succeeds with `num_colours` >= max degree + 1 (Vizing's bound).
+
+  Args:
+    edges: int [E, 2] undirected edges, no duplicates or loops.
+    num_vertices: V (ids in [0, V)).
+    num_colours: C >= max degree + 1.
+  Returns:
+    int32 [E] colours in [0, C).
+  Raises:
+    ValueError if C < max degree + 1.
+  """
+  edges = np.asarray(edges, np.int64).reshape(-1, 2)
+  deg = np.bincount(edges.ravel(), minlength=num_vertices) if len(edges) else np.zeros(1, int)
+  if num_colours < int(deg.max()) + 1:
+    raise ValueError(f"edge_colouring: {num_colours} colours < max degree {int(deg.max())} + 1")
+  at = [dict() for _ in range(num_vertices)]       # at[v][colour] = neighbour
+  colour = {}
+
+  def free(v):
+    return next(c for c in range(num_colours) if c not in at[v])
+
+  def is_free(v, c):
+    return c not in at[v]
+
+  def set_colour(a, b, c):
+    old = colour.pop((min(a, b), max(a, b)), None)
+    if old is not None:
+      del at[a][old], at[b][old]
+    if c is not None:
+      colour[(min(a, b), max(a, b))] = c
+      at[a][c], at[b][c] = b, a
+
+  def misra_gries(u, v):
+    neighbours = [int(w) for w in adj[u]]
+    fan = [v]
+    while True:
+      last = fan[-1]
+      nxt = next((w for w in neighbours if w not in fan and (min(u, w), max(u, w)) in colour
+                  and is_free(last, colour[(min(u, w), max(u, w))])), None)
+      if nxt is None:
+        break
+      fan.append(nxt)
+    c, d = free(u), free(fan[-1])
+    # Flip the cd-path from u (it starts with a d edge, since c is free on u).
+    path, a, want = [], u, d
+    while want in at[a]:
+      b = at[a][want]
+      path.append((a, b, want))
+      a, want = b, (c if want == d else d)
+    for a, b, _ in path:
+      set_colour(a, b, None)
+    for a, b, col in path:
+      set_colour(a, b, c if col == d else d)
+    # The first fan vertex with d free whose prefix is still a fan.
+    for j, w in enumerate(fan):
+      prefix_ok = all(
+          (min(u, fan[i + 1]), max(u, fan[i + 1])) in colour
+          and is_free(fan[i], colour[(min(u, fan[i + 1]), max(u, fan[i + 1]))])
+          for i in range(j))
+      if prefix_ok and is_free(w, d):
+        break
+    else:  # pragma: no cover - guaranteed by the Misra-Gries argument
+      raise AssertionError("edge_colouring: no fan vertex with the free colour")
+    shifted = [colour[(min(u, fan[i + 1]), max(u, fan[i + 1]))] for i in range(j)]
+    for i in range(j + 1):
+      if (min(u, fan[i]), max(u, fan[i])) in colour:
+        set_colour(u, fan[i], None)
+    for i in range(j):
+      set_colour(u, fan[i], shifted[i])
+    set_colour(u, fan[j], d)
+
+  adj = [[] for _ in range(num_vertices)]
+  for a, b in edges:
+    adj[a].append(b)
+    adj[b].append(a)
+  order = np.argsort(-(deg[edges[:, 0]] + deg[edges[:, 1]]), kind="stable")
+  for e in order:
+    a, b = int(edges[e, 0]), int(edges[e, 1])
+    c = next((c for c in range(num_colours) if c not in at[a] and c not in at[b]), None)
+    if c is None:
+      misra_gries(a, b)
+    else:
+      set_colour(a, b, c)
+  return np.array([colour[(min(int(a), int(b)), max(int(a), int(b)))] for a, b in edges],
+                  np.int32)
+
+
+def coloured_sweep(x: jax.Array, w: jax.Array, nbr: jax.Array, rest: jax.Array,
+                   mask: jax.Array, alpha_tilde: jax.Array,
+                   lam: jax.Array) -> tuple[jax.Array, jax.Array]:
+  """One Gauss-Seidel sweep of the edge constraints, colour by colour.
+
+  Within a colour every vertex has at most one edge, so both ends of each edge apply
+  their full XPBD correction at once (no averaging, no conflicts) and the next colour
+  sees the result. Both ends compute bit-identical multiplier updates (the same sums in
+  mirrored order), so each pair's corrections are equal and opposite up to the mass ratio.
+
+  Args:
+    x: float32 [3, V] positions; w: float32 [V] inverse masses.
+    nbr: int32 [C, V] the partner of each vertex in colour c (itself: none);
+    rest: float32 [C, V] rest lengths; mask: bool [C, V].
+    alpha_tilde: compliance / h^2; lam: float32 [C, V] multipliers of this substep.
+  Returns:
+    (x float32 [3, V], lam float32 [C, V]).
+  """
+  def colour(x, t):
+    j, r, m, l = t
+    d = x[:, j] - x
+    dist = safe_norm(d, axis=0)
+    denom = w + w[j] + alpha_tilde
+    active = m & (denom > 0.0)
+    dlam = jnp.where(active, (dist - r - alpha_tilde * l) / jnp.where(active, denom, 1.0), 0.0)
+    return x + (w * dlam / dist)[None] * d, l + dlam
+
+  return jax.lax.scan(colour, x, (nbr, rest, mask, lam))
