@@ -35,37 +35,18 @@ PRESETS = {
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--data", help="dataset root (mfjax.dataset format)")
+    from mfjax.training.cli import add_run_args
+    from mfjax.training.contact import ContactTrainConfig
+    add_run_args(p, ContactTrainConfig, PRESETS,
+                 'JSON dict of ContactConfig fields, e.g. \'{"heat_sigma": 0.1}\'')
     p.add_argument("--synthetic", type=int, default=0,
                    help="train on this many SYNTHETIC records (mfjax.dataset.synthetic) "
                         "instead of --data; a fifth as many, other seed, are the test set")
     p.add_argument("--num-points", type=int, default=2048, help="points per synthetic cloud")
-    p.add_argument("--workdir", required=True, help="run directory")
-    p.add_argument("--steps", type=int, default=3000)
-    p.add_argument("--batch-size", type=int, default=32, help="global batch size")
-    p.add_argument("--lr", type=float, default=1e-3)
-    p.add_argument("--warmup-steps", type=int, default=100)
-    p.add_argument("--decay", default="cosine", choices=["cosine", "step", "constant"])
-    p.add_argument("--weight-decay", type=float, default=0.01)
-    p.add_argument("--clip-norm", type=float, default=5.0)
     p.add_argument("--horizon", type=int, default=10, help="frames from P to P'")
-    p.add_argument("--rotation-deg", type=float, default=30.0)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--save-every", type=int, default=500)
-    p.add_argument("--log-every", type=int, default=50)
-    p.add_argument("--model", default="base", choices=sorted(PRESETS))
-    p.add_argument("--model-override", default="{}",
-                   help='JSON dict of ContactConfig fields, e.g. \'{"heat_sigma": 0.1}\'')
-    p.add_argument("--time-limit-min", type=float,
-                   help="stop training (checkpointed; rerun to resume) after this many minutes")
-    p.add_argument("--eval-only", action="store_true")
-    p.add_argument("--no-eval", action="store_true")
-    p.add_argument("--eval-split", default="test")
     p.add_argument("--eval-samples", type=int, default=160)
-    p.add_argument("--eval-max-records", type=int)
     p.add_argument("--nms-min-neighbors", type=int,
                    help="default: 10 (MetaFold) scaled by num_points / 2048")
-    p.add_argument("--no-progress", action="store_true")
     return p.parse_args(argv)
 
 
@@ -89,6 +70,9 @@ def main(argv=None) -> int:
     if not args.data and not args.synthetic:
         print("one of --data or --synthetic is required", file=sys.stderr)
         return 2
+    if not args.workdir:
+        print("--workdir is required", file=sys.stderr)
+        return 2
     from mfjax.control.contact import SelectionConfig
     from mfjax.models import contact_cvae as cc
     from mfjax.training import contact as tr
@@ -111,7 +95,7 @@ def main(argv=None) -> int:
             warmup_steps=args.warmup_steps, decay=args.decay, weight_decay=args.weight_decay,
             clip_norm=args.clip_norm, seed=args.seed, save_every=args.save_every,
             log_every=args.log_every, horizon=args.horizon, rotation_deg=args.rotation_deg)
-        limit = None if args.time_limit_min is None else 60.0 * args.time_limit_min
+        limit = None if args.max_minutes is None else 60.0 * args.max_minutes
         state = tr.train(args.data, workdir, mc, tc, records=train_recs,
                          progress=not args.no_progress, time_limit_s=limit)
         params = state.params

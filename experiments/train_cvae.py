@@ -41,40 +41,21 @@ PRESETS = {
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--data", help="dataset root (mfjax.dataset format)")
-    p.add_argument("--workdir", help="run directory (checkpoints, metrics, config)")
-    p.add_argument("--steps", type=int, default=4000)
-    p.add_argument("--batch-size", type=int, default=32, help="global batch size")
-    p.add_argument("--lr", type=float, default=6e-4)
-    p.add_argument("--warmup-steps", type=int, default=200)
-    p.add_argument("--decay", default="cosine", choices=["cosine", "step", "constant"])
-    p.add_argument("--weight-decay", type=float, default=0.01)
-    p.add_argument("--clip-norm", type=float, default=5.0)
+    from mfjax.training.cli import add_run_args
+    from mfjax.training.cvae import TrainConfig
+    add_run_args(p, TrainConfig, PRESETS,
+                 'JSON dict of CVAEConfig fields, e.g. \'{"dtype": "bfloat16"}\'')
     p.add_argument("--beta", type=float, default=0.01, help="KL weight")
     p.add_argument("--chamfer-weight", type=float, default=0.0)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--save-every", type=int, default=500)
-    p.add_argument("--log-every", type=int, default=50)
     p.add_argument("--no-augment", action="store_true", help="turn every augmentation off")
     p.add_argument("--no-paraphrase", action="store_true",
                    help="train on each record's own text only")
-    p.add_argument("--model", default="base", choices=sorted(PRESETS))
-    p.add_argument("--model-override", default="{}",
-                   help='JSON dict of CVAEConfig fields, e.g. \'{"dtype": "bfloat16"}\'')
     p.add_argument("--embeddings", help=".npz of precomputed text embeddings (texts, "
                                         "embeddings); default: MiniLM")
     p.add_argument("--export-embeddings", help="write the embeddings of every seen and "
                                                "unseen phrasing (+ --data texts) and exit")
-    p.add_argument("--eval-only", action="store_true")
-    p.add_argument("--no-eval", action="store_true")
-    p.add_argument("--eval-split", default="test")
     p.add_argument("--eval-z-scale", type=float, default=1.0)
-    p.add_argument("--eval-max-records", type=int)
     p.add_argument("--export-dtype", default="float32", choices=["float32", "bfloat16"])
-    p.add_argument("--no-progress", action="store_true")
-    p.add_argument("--max-minutes", type=float,
-                   help="stop (checkpoint, export, evaluate) after this much training time; "
-                        "running the command again resumes")
     return p.parse_args(argv)
 
 
@@ -95,7 +76,7 @@ def train_config(args):
                      weight_decay=args.weight_decay, clip_norm=args.clip_norm,
                      beta_kl=args.beta, chamfer_weight=args.chamfer_weight, seed=args.seed,
                      save_every=args.save_every, log_every=args.log_every,
-                     paraphrase=not args.no_paraphrase)
+                     rotation_deg=args.rotation_deg, paraphrase=not args.no_paraphrase)
     if args.no_augment:
         tc = dataclasses.replace(tc, start_frame_prob=0.0, occlusion_prob=0.0,
                                  rotation_deg=0.0, height_scale=(1.0, 1.0))

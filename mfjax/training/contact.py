@@ -42,13 +42,14 @@ from mfjax.control import contact as contact_sel
 from mfjax.models import contact_cvae as cc
 from mfjax.training import mesh as mesh_lib
 from mfjax.training.checkpoint import CheckpointManager
+from mfjax.training.config import JsonConfig
 from mfjax.training.metrics import MetricsWriter, Progress
 from mfjax.training.optim import make_optimizer, make_schedule
 from mfjax.training.order import batch_indices
 
 
 @dataclasses.dataclass(frozen=True)
-class ContactTrainConfig:
+class ContactTrainConfig(JsonConfig):
     """Optimisation, segment sampling, augmentation and bookkeeping (saved as JSON)."""
 
     steps: int = 3000
@@ -65,23 +66,6 @@ class ContactTrainConfig:
     rotation_deg: float = 30.0
     height_scale: tuple[float, float] = (0.9, 1.1)
     min_motion: float = 1e-3   # metres; segments whose grippers move less carry no direction
-
-    def to_dict(self) -> dict[str, Any]:
-        d = dataclasses.asdict(self)
-        d["height_scale"] = list(self.height_scale)
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "ContactTrainConfig":
-        d = dict(d)
-        unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
-        if unknown:
-            raise ValueError(f"unknown ContactTrainConfig fields: {sorted(unknown)}")
-        if "height_scale" in d:
-            d["height_scale"] = tuple(d["height_scale"])
-        return cls(**d)
-
-
 
 
 # --------------------------------------------------------------------------- samples

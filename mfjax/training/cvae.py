@@ -34,13 +34,14 @@ from mfjax.models.trajectory_cvae import (CVAEConfig, TrajectoryCVAE, init_param
                                           normalize, num_params, sample_trajectory)
 from mfjax.training import mesh as mesh_lib
 from mfjax.training.checkpoint import CheckpointManager
+from mfjax.training.config import JsonConfig
 from mfjax.training.metrics import MetricsWriter, Progress
 from mfjax.training.optim import make_optimizer, make_schedule
 from mfjax.training.order import batch_indices
 
 
 @dataclasses.dataclass(frozen=True)
-class TrainConfig:
+class TrainConfig(JsonConfig):
     """Optimisation, augmentation and bookkeeping of a CVAE run (saved as JSON).
 
     Augmentation (DESIGN.md): with probability `start_frame_prob` the trajectory starts
@@ -71,23 +72,6 @@ class TrainConfig:
     rotation_deg: float = 30.0
     height_scale: tuple[float, float] = (0.9, 1.1)
     paraphrase: bool = True
-
-    def to_dict(self) -> dict[str, Any]:
-        d = dataclasses.asdict(self)
-        d["height_scale"] = list(self.height_scale)
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "TrainConfig":
-        d = dict(d)
-        unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
-        if unknown:
-            raise ValueError(f"unknown TrainConfig fields: {sorted(unknown)}")
-        if "height_scale" in d:
-            d["height_scale"] = tuple(d["height_scale"])
-        return cls(**d)
-
-
 
 
 # --------------------------------------------------------------------------- augmentation

@@ -1,0 +1,46 @@
+"""The command-line options every training script shares (train_cvae, train_contact).
+
+Defaults come from the script's train-config dataclass, so the CLI and the library agree
+on one set of numbers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from typing import Iterable
+
+
+def add_run_args(p: argparse.ArgumentParser, config_cls: type, presets: Iterable[str],
+                 model_help: str) -> None:
+    """Adds data/run/optimiser/bookkeeping/evaluation options to `p`.
+
+    config_cls: a dataclass with fields steps, batch_size, lr, warmup_steps, decay,
+      weight_decay, clip_norm, seed, save_every, log_every, rotation_deg (their defaults
+      become the options' defaults).
+    """
+    d = {f.name: f.default for f in dataclasses.fields(config_cls)}
+    p.add_argument("--data", help="dataset root (mfjax.dataset format)")
+    p.add_argument("--workdir", help="run directory (checkpoints, metrics, config)")
+    p.add_argument("--steps", type=int, default=d["steps"])
+    p.add_argument("--batch-size", type=int, default=d["batch_size"], help="global batch size")
+    p.add_argument("--lr", type=float, default=d["lr"])
+    p.add_argument("--warmup-steps", type=int, default=d["warmup_steps"])
+    p.add_argument("--decay", default=d["decay"], choices=["cosine", "step", "constant"])
+    p.add_argument("--weight-decay", type=float, default=d["weight_decay"])
+    p.add_argument("--clip-norm", type=float, default=d["clip_norm"])
+    p.add_argument("--rotation-deg", type=float, default=d["rotation_deg"],
+                   help="augmentation: rotation about the vertical up to +-this")
+    p.add_argument("--seed", type=int, default=d["seed"])
+    p.add_argument("--save-every", type=int, default=d["save_every"])
+    p.add_argument("--log-every", type=int, default=d["log_every"])
+    p.add_argument("--model", default="base", choices=sorted(presets))
+    p.add_argument("--model-override", default="{}", help=model_help)
+    p.add_argument("--max-minutes", "--time-limit-min", dest="max_minutes", type=float,
+                   help="stop (checkpoint, export, evaluate) after this much training time; "
+                        "running the command again resumes")
+    p.add_argument("--eval-only", action="store_true")
+    p.add_argument("--no-eval", action="store_true")
+    p.add_argument("--eval-split", default="test")
+    p.add_argument("--eval-max-records", type=int)
+    p.add_argument("--no-progress", action="store_true")

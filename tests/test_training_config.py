@@ -1,0 +1,39 @@
+"""The shared JSON round trip of training configs and the shared CLI options."""
+
+import argparse
+import json
+
+import pytest
+
+from mfjax.training.cli import add_run_args
+from mfjax.training.contact import ContactTrainConfig
+from mfjax.training.cvae import TrainConfig
+
+
+@pytest.mark.parametrize("cls", [TrainConfig, ContactTrainConfig])
+def test_json_round_trip_restores_tuples(cls):
+    c = cls(height_scale=(0.8, 1.2), steps=7)
+    d = json.loads(json.dumps(c.to_dict()))
+    assert d["height_scale"] == [0.8, 1.2]
+    back = cls.from_dict(d)
+    assert back == c and isinstance(back.height_scale, tuple)
+
+
+@pytest.mark.parametrize("cls", [TrainConfig, ContactTrainConfig])
+def test_unknown_fields_are_named(cls):
+    with pytest.raises(ValueError, match="bogus_field"):
+        cls.from_dict({"steps": 3, "bogus_field": 1})
+
+
+@pytest.mark.parametrize("cls", [TrainConfig, ContactTrainConfig])
+def test_cli_defaults_are_the_config_defaults(cls):
+    p = argparse.ArgumentParser()
+    add_run_args(p, cls, ["base"], "")
+    a = p.parse_args([])
+    c = cls()
+    for f in ("steps", "batch_size", "lr", "warmup_steps", "decay", "weight_decay",
+              "clip_norm", "seed", "save_every", "log_every", "rotation_deg"):
+        assert getattr(a, f) == getattr(c, f), f
+    # both spellings of the time limit reach one option
+    assert p.parse_args(["--time-limit-min", "2.5"]).max_minutes == 2.5
+    assert p.parse_args(["--max-minutes", "1"]).max_minutes == 1.0
