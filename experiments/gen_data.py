@@ -1,7 +1,7 @@
 """Generate the folding dataset with the heuristic oracle, or validate one.
 
   python -m experiments.gen_data --out DIR [--garments-per-category N] [--seed S] [--batch B]
-                                 [--resolution R] [--workers W]
+                                 [--resolution R] [--workers W] [--full-res]
   python -m experiments.gen_data --validate DIR
 
 Default: MetaFold's 1210 garments in its proportions (666 no-sleeve, 121 short-sleeve,
@@ -53,6 +53,9 @@ def parse_args(argv=None):
     p.add_argument("--steps-per-frame", type=int, default=6)
     p.add_argument("--num-points", type=int, default=2048,
                    help="points sampled per trajectory (the same vertex ids in every frame)")
+    p.add_argument("--full-res", action="store_true",
+                   help="also store every mesh vertex per frame (full_trajectory [F, V, 3], "
+                        "zero-padded to the vertex capacity V, and num_vertices)")
     p.add_argument("--workers", type=int, default=None,
                    help="CPU processes for meshing/metrics/writing (default: 0 on a CPU-only "
                         "machine, else min(15, cores - 1))")
@@ -160,7 +163,7 @@ def main(argv=None) -> int:
         config = gen.GenConfig(garments=garments, resolution=args.resolution, batch=args.batch,
                                variants=args.variants, seed=args.seed, test_every=args.test_every,
                                frames=args.frames, steps_per_frame=args.steps_per_frame,
-                               num_points=args.num_points)
+                               num_points=args.num_points, full_res=args.full_res)
     except ValueError as e:
         print(f"gen_data: {e}", file=sys.stderr)
         return 2

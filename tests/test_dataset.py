@@ -314,3 +314,76 @@ def test_synthetic_records_are_rigid_folds():
             assert r["grasp_paths"][g, 10, 2] > 0.05   # lifted mid-arc
     assert synthetic_records(5, 1, num_points=64)[3]["trajectory"].tobytes() == \
         synthetic_records(5, 1, num_points=64)[3]["trajectory"].tobytes()
+
+
+def _with_full_res(records, extra=7):
+    """Records plus full-resolution fields: every vertex id < num_vertices gets a position,
+    the sampled ids the trajectory's, the padding rows zeros."""
+    nvs = [int(np.max(r["vertex_ids"])) + 1 + extra for r in records]
+    cap = max(nvs) + 5
+    out = []
+    for r, nv in zip(records, nvs):
+        traj = np.asarray(r["trajectory"])
+        full = np.zeros((traj.shape[0], cap, 3), np.float32)
+        full[:, :nv] = traj.mean(axis=1, keepdims=True) + 0.01 * np.arange(nv)[None, :, None]
+        full[:, np.asarray(r["vertex_ids"])] = traj
+        out.append({**r, "full_trajectory": full, "num_vertices": np.int32(nv)})
+    return out, cap
+
+
+def test_full_resolution_fields_round_trip_and_validate(tmp_path, records):
+    full, cap = _with_full_res(records[:8])
+    root = str(tmp_path / "full")
+    man = write_dataset(root, full, CONFIG, records_per_shard=4)
+    assert man["dims"]["V"] == cap and "full_trajectory" in man["fields"]
+    assert validate_dataset(root) == []
+    ds = TrajectoryDataset(root, "all")
+    assert ds.has_full_res
+    for i, r in enumerate(full):
+        got = ds.get(i)
+        np.testing.assert_array_equal(got["full_trajectory"], r["full_trajectory"])
+        assert int(got["num_vertices"]) == int(r["num_vertices"])
+        np.testing.assert_array_equal(got["full_trajectory"][:, got["vertex_ids"]], got["trajectory"])
+    assert ds.get([0, 5], fields=["full_trajectory"])["full_trajectory"].shape == (2, 21, cap, 3)
+    # A dataset without them says how to get them.
+    plain = str(tmp_path / "plain")
+    write_dataset(plain, records[:4], CONFIG, records_per_shard=4)
+    assert not TrajectoryDataset(plain, "all").has_full_res
+    with pytest.raises(ValueError, match="--full-res"):
+        TrajectoryDataset(plain, "all").field("full_trajectory")
+    # Writer checks: both fields or neither, zero padding, ids below the vertex count.
+    bad = dict(full[0])
+    del bad["num_vertices"]
+    with pytest.raises(ValueError, match="full-resolution fields"):
+        write_dataset(str(tmp_path / "b1"), [bad], CONFIG)
+    bad = dict(full[0], full_trajectory=full[0]["full_trajectory"].copy())
+    bad["full_trajectory"][:, -1] = 1.0
+    with pytest.raises(ValueError, match="must be 0"):
+        write_dataset(str(tmp_path / "b2"), [bad], CONFIG)
+    bad = dict(full[0], num_vertices=np.int32(int(np.max(full[0]["vertex_ids"]))))
+    with pytest.raises(ValueError, match="num_vertices"):
+        write_dataset(str(tmp_path / "b3"), [bad], CONFIG)
+    with pytest.raises(ValueError, match="no full-resolution"):
+        write_dataset(str(tmp_path / "b4"), [records[0], full[1]], CONFIG)
+
+
+def test_validate_catches_full_resolution_inconsistency(tmp_path, records):
+    full, _ = _with_full_res(records[:4])
+    root = str(tmp_path / "f")
+    write_dataset(root, full, CONFIG, records_per_shard=4)
+    shard = os.path.join(root, "shards", "00000")
+    # Rewrite one file coherently (checksums updated), so only the content check can fail.
+    path = os.path.join(shard, "full_trajectory.npy")
+    arr = np.load(path)
+    arr[2, 3, int(full[2]["vertex_ids"][0])] += 0.05
+    np.save(path, arr)
+    import json
+    meta = json.loads(open(os.path.join(shard, "shard.json")).read())
+    meta["files"]["full_trajectory.npy"]["sha256"] = fmt.sha256_file(path)
+    open(os.path.join(shard, "shard.json"), "wb").write(fmt.canonical_json(meta))
+    man = json.loads(open(os.path.join(root, "manifest.json")).read())
+    man["shards"][0]["files"] = meta["files"]
+    man["shards"][0]["shard_json_sha256"] = fmt.sha256_file(os.path.join(shard, "shard.json"))
+    open(os.path.join(root, "manifest.json"), "wb").write(fmt.canonical_json(man))
+    problems = validate_dataset(root)
+    assert len(problems) == 1 and "differs from full_trajectory" in problems[0] and "[2]" in problems[0], problems

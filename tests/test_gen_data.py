@@ -270,6 +270,38 @@ def test_record_contents_are_sensible(base):
     assert np.max(np.abs(traj[:, -1] - traj[:, 0])) > 0.05
 
 
+def test_full_resolution_vertices(base, tmp_path, cache_dir, capsys):
+    # The pants garment of the base dataset again, with --full-res: the same fold, and every
+    # mesh vertex per frame besides the sampled points.
+    out = tmp_path / "full"
+    _run(out, cache_dir, "--garments", "pants=1", "--full-res")
+    rc, text = _validate(out, capsys)
+    assert rc == 0, text
+    config = gen.GenConfig(**{**_config().__dict__, "garments": {"pants": 1}, "full_res": True})
+    assert load_manifest(str(out))["config"] == json.loads(json.dumps(config.to_json()))
+    ds = TrajectoryDataset(str(out), split="all")
+    assert ds.has_full_res and ds.dims["V"] == gen.full_res_capacity(config)
+    r = ds.get(np.arange(len(ds)))
+    (spec,) = gen.plan_shards(config)
+    (g,) = gen.build_shard_garments(config, spec)
+    assert np.all(r["num_vertices"] == g.num_vertices) and len(ds) == 2
+    full = r["full_trajectory"]
+    assert full.shape == (2, config.frames + 1, ds.dims["V"], 3)
+    assert np.all(full[:, :, g.num_vertices:] == 0)
+    for j in range(2):
+        np.testing.assert_array_equal(full[j][:, r["vertex_ids"][j]], r["trajectory"][j])
+    s0, s1 = np.argsort(r["stage"])
+    d = np.linalg.norm(full[s0, 0, :g.num_vertices] - g.vertices, axis=-1)
+    assert d.max() < 0.013 and np.median(d) < 2e-3
+    np.testing.assert_array_equal(full[s1, 0], full[s0, -1])
+    # Recording them changes nothing else: the base dataset's pants records, bit for bit.
+    b = TrajectoryDataset(base[0], split="all")
+    bp = b.get(np.nonzero(b.category == "pants")[0])
+    order = np.argsort(bp["stage"])
+    np.testing.assert_array_equal(bp["trajectory"][order], r["trajectory"][[s0, s1]])
+    np.testing.assert_array_equal(bp["grasp_paths"][order], r["grasp_paths"][[s0, s1]])
+
+
 def test_bad_arguments_exit_2(capsys):
     assert gen_data.main(["--out", "/tmp/x", "--categories", "socks"]) == 2
     assert gen_data.main(["--out", "/tmp/x", "--garments", "pants:3"]) == 2

@@ -18,6 +18,12 @@ One record is one fold-stage trajectory. Per record (F = num_frames = 21, N = nu
   text              str                the instruction.
   split             str                "train" or "test" (assigned by the `SplitRule`).
 
+Optional full-resolution fields (a dataset has both or neither; V = vertex capacity):
+
+  full_trajectory   float32 [F, V, 3]  every mesh vertex at each frame (vertex id = row),
+                                       rows >= num_vertices are 0.
+  num_vertices      int32   []         the garment's vertex count (<= V).
+
 Layout of a dataset root::
 
   root/config.json               the generation config (JSON, sorted keys) and split rule.
@@ -62,11 +68,33 @@ ARRAY_FIELDS: dict[str, tuple[str, tuple[str | int, ...]]] = {
     "success": ("bool", ()),
     "params": ("float32", ("P",)),
 }
+# Optional: the full-resolution vertices per frame, padded to a capacity V (`has_full_res`).
+FULL_RES_FIELDS: dict[str, tuple[str, tuple[str | int, ...]]] = {
+    "full_trajectory": ("float32", ("F", "V", 3)),
+    "num_vertices": ("int32", ()),
+}
 STRING_FIELDS = ("category", "task_id", "text", "split")
 # Fields the caller supplies (split is assigned by the writer from the garment id).
 INPUT_STRING_FIELDS = ("category", "task_id", "text")
 SHARD_FILES = tuple(f"{k}.npy" for k in ARRAY_FIELDS) + ("strings.json",)  # listed in shard.json
-FLOAT_FIELDS = tuple(k for k, (d, _) in ARRAY_FIELDS.items() if d.startswith("float"))
+FLOAT_FIELDS = tuple(k for k, (d, _) in {**ARRAY_FIELDS, **FULL_RES_FIELDS}.items()
+                     if d.startswith("float"))
+
+
+def has_full_res(dims: dict[str, int]) -> bool:
+    """Whether a dataset with these dims holds the full-resolution fields (dim "V")."""
+    return "V" in dims
+
+
+def array_fields(dims: dict[str, int]) -> dict[str, tuple[str, tuple[str | int, ...]]]:
+    """The array fields of a dataset with `dims`: `ARRAY_FIELDS`, and `FULL_RES_FIELDS`
+    when it has the vertex capacity dim "V"."""
+    return {**ARRAY_FIELDS, **FULL_RES_FIELDS} if has_full_res(dims) else dict(ARRAY_FIELDS)
+
+
+def shard_files(dims: dict[str, int]) -> tuple[str, ...]:
+    """The files listed in a shard.json of a dataset with `dims`."""
+    return tuple(f"{k}.npy" for k in array_fields(dims)) + ("strings.json",)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -134,7 +162,8 @@ def resolve_shape(shape: tuple[str | int, ...], dims: dict[str, int]) -> tuple[i
 
 
 def infer_dims(record: dict[str, Any]) -> dict[str, int]:
-    """The dims F, N, K, P of one record (raises ValueError on a malformed record)."""
+    """The dims F, N, K, P (and V with the full-resolution fields) of one record (raises
+    ValueError on a malformed record)."""
     try:
         traj = np.asarray(record["trajectory"])
         gids = np.asarray(record["grasp_vertex_ids"])
@@ -147,8 +176,18 @@ def infer_dims(record: dict[str, Any]) -> dict[str, int]:
         raise ValueError(f"grasp_vertex_ids must be [{NUM_GRIPPERS}, K], got shape {gids.shape}")
     if params.ndim != 1:
         raise ValueError(f"params must be [P], got shape {params.shape}")
-    return {"F": int(traj.shape[0]), "N": int(traj.shape[1]), "K": int(gids.shape[1]),
+    dims = {"F": int(traj.shape[0]), "N": int(traj.shape[1]), "K": int(gids.shape[1]),
             "P": int(params.shape[0])}
+    present = [k for k in FULL_RES_FIELDS if k in record]
+    if present and len(present) != len(FULL_RES_FIELDS):
+        raise ValueError(f"record has {present} but not all of the full-resolution fields "
+                         f"{list(FULL_RES_FIELDS)}")
+    if present:
+        full = np.asarray(record["full_trajectory"])
+        if full.ndim != 3 or full.shape[2] != 3:
+            raise ValueError(f"full_trajectory must be [F, V, 3], got shape {full.shape}")
+        dims["V"] = int(full.shape[1])
+    return dims
 
 
 def check_record(record: dict[str, Any], dims: dict[str, int], where: str = "record") -> dict[str, Any]:
@@ -158,7 +197,11 @@ def check_record(record: dict[str, Any], dims: dict[str, int], where: str = "rec
     bad id, unknown category).
     """
     out: dict[str, Any] = {}
-    for name, (dtype, shape) in ARRAY_FIELDS.items():
+    fields = array_fields(dims)
+    extra = [k for k in FULL_RES_FIELDS if k in record and k not in fields]
+    if extra:
+        raise ValueError(f"{where}: has {extra} but the dataset has no full-resolution fields")
+    for name, (dtype, shape) in fields.items():
         if name not in record:
             raise ValueError(f"{where}: missing field {name!r}")
         raw = np.asarray(record[name])
@@ -185,6 +228,14 @@ def check_record(record: dict[str, Any], dims: dict[str, int], where: str = "rec
         raise ValueError(f"{where}: grasp_vertex_ids must be >= 0 or -1 (padding)")
     if int(out["stage"]) < 0:
         raise ValueError(f"{where}: stage must be >= 0, got {int(out['stage'])}")
+    if "num_vertices" in out:
+        nv = int(out["num_vertices"])
+        if not 0 < nv <= dims["V"]:
+            raise ValueError(f"{where}: num_vertices {nv} not in [1, V = {dims['V']}]")
+        if np.any(out["full_trajectory"][:, nv:] != 0.0):
+            raise ValueError(f"{where}: full_trajectory rows >= num_vertices ({nv}) must be 0")
+        if np.any(out["vertex_ids"] >= nv) or np.any(out["grasp_vertex_ids"] >= nv):
+            raise ValueError(f"{where}: vertex ids >= num_vertices ({nv})")
     for name in INPUT_STRING_FIELDS:
         if name not in record:
             raise ValueError(f"{where}: missing field {name!r}")

@@ -37,7 +37,9 @@ class TrajectoryDataset:
     `get(i)` returns one record (arrays without a batch axis, strings as `str`);
     `get([i, j, ...])` returns a batch (arrays with a leading batch axis, strings as a
     `np.ndarray` of `str`). Arrays are copies read from the memory maps, with the shapes and
-    dtypes of `format.ARRAY_FIELDS`.
+    dtypes of `format.ARRAY_FIELDS` (and `format.FULL_RES_FIELDS` when the dataset has
+    them: `has_full_res`; `full_trajectory` [F, V, 3] is every mesh vertex per frame, rows
+    >= `num_vertices` zero).
     """
 
     def __init__(self, root: str, split: str = "train"):
@@ -47,6 +49,7 @@ class TrajectoryDataset:
         self.split = split
         self.manifest = load_manifest(self.root)
         self.dims = dict(self.manifest["dims"])
+        self.array_fields = fmt.array_fields(self.dims)
         self._shards = self.manifest["shards"]
         self._maps: dict[int, dict[str, np.ndarray]] = {}
         shard_of, row_of = [], []
@@ -63,6 +66,11 @@ class TrajectoryDataset:
         self._shard_of = np.asarray(shard_of, dtype=np.int64)
         self._row_of = np.asarray(row_of, dtype=np.int64)
         self._strings = {k: np.asarray(v, dtype=str) for k, v in strings.items()}
+
+    @property
+    def has_full_res(self) -> bool:
+        """Whether the records hold the full-resolution vertices (`full_trajectory`)."""
+        return fmt.has_full_res(self.dims)
 
     def __len__(self) -> int:
         return int(self._shard_of.shape[0])
@@ -84,7 +92,7 @@ class TrajectoryDataset:
         if m is None:
             d = os.path.join(self.root, self._shards[shard]["path"])
             m = {name: np.load(os.path.join(d, f"{name}.npy"), mmap_mode="r", allow_pickle=False)
-                 for name in fmt.ARRAY_FIELDS}
+                 for name in self.array_fields}
             self._maps[shard] = m
         return m
 
@@ -93,10 +101,16 @@ class TrajectoryDataset:
         if name in self._strings:
             idx = np.arange(len(self)) if indices is None else self._check_indices(indices)
             return self._strings[name][idx]
-        if name not in fmt.ARRAY_FIELDS:
-            raise ValueError(f"unknown field {name!r}")
+        if name not in self.array_fields:
+            raise ValueError(self._unknown(name))
         idx = np.arange(len(self)) if indices is None else self._check_indices(indices)
         return self._gather([name], idx)[name]
+
+    def _unknown(self, name: str) -> str:
+        if name in fmt.FULL_RES_FIELDS:
+            return (f"field {name!r}: {self.root} has no full-resolution vertices (generate "
+                    "it with `experiments.gen_data --full-res`)")
+        return f"unknown field {name!r}"
 
     def _check_indices(self, indices) -> np.ndarray:
         idx = np.asarray(indices)
@@ -112,7 +126,7 @@ class TrajectoryDataset:
     def _gather(self, names: Sequence[str], idx: np.ndarray) -> dict[str, np.ndarray]:
         out = {}
         for name in names:
-            dtype, shape = fmt.ARRAY_FIELDS[name]
+            dtype, shape = self.array_fields[name]
             out[name] = np.empty((idx.shape[0],) + fmt.resolve_shape(shape, self.dims), dtype=dtype)
         shards = self._shard_of[idx]
         for s in np.unique(shards):
@@ -129,11 +143,11 @@ class TrajectoryDataset:
         """Records at `indices` (an int gives one record without the batch axis)."""
         single = isinstance(indices, (int, np.integer))
         idx = self._check_indices([indices] if single else indices)
-        names = list(fmt.ARRAY_FIELDS) + list(fmt.STRING_FIELDS) if fields is None else list(fields)
+        names = list(self.array_fields) + list(fmt.STRING_FIELDS) if fields is None else list(fields)
         for n in names:
-            if n not in fmt.ARRAY_FIELDS and n not in fmt.STRING_FIELDS:
-                raise ValueError(f"unknown field {n!r}")
-        out: dict[str, Any] = self._gather([n for n in names if n in fmt.ARRAY_FIELDS], idx)
+            if n not in self.array_fields and n not in fmt.STRING_FIELDS:
+                raise ValueError(self._unknown(n))
+        out: dict[str, Any] = self._gather([n for n in names if n in self.array_fields], idx)
         for n in names:
             if n in fmt.STRING_FIELDS:
                 out[n] = self._strings[n][idx]

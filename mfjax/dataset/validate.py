@@ -36,8 +36,9 @@ def _validate_shard(root: str, info: dict[str, Any], dims: dict[str, int],
         problems.append(f"{where}: dims {meta.get('dims')} != manifest dims {dims}")
     n = int(info.get("num_records", -1))
     files = info.get("files", {})
-    if set(files) != set(fmt.SHARD_FILES):
-        problems.append(f"{where}: lists files {sorted(files)}, expected {sorted(fmt.SHARD_FILES)}")
+    want_files = fmt.shard_files(dims)
+    if set(files) != set(want_files):
+        problems.append(f"{where}: lists files {sorted(files)}, expected {sorted(want_files)}")
     corrupt = set()
     for name, finfo in sorted(files.items()):
         p = os.path.join(d, name)
@@ -52,7 +53,7 @@ def _validate_shard(root: str, info: dict[str, Any], dims: dict[str, int],
             problems.append(f"{where}: file {name} checksum mismatch (corrupt)")
             corrupt.add(name)
     arrays: dict[str, np.ndarray] = {}
-    for name, (dtype, shape) in fmt.ARRAY_FIELDS.items():
+    for name, (dtype, shape) in fmt.array_fields(dims).items():
         fname = f"{name}.npy"
         if fname not in files:
             problems.append(f"{where}: field {name} not listed")
@@ -81,6 +82,26 @@ def _validate_shard(root: str, info: dict[str, Any], dims: dict[str, int],
         problems.append(f"{where}: grasp_vertex_ids below -1")
     if "stage" in arrays and n and arrays["stage"].min() < 0:
         problems.append(f"{where}: negative stage")
+    if "num_vertices" in arrays and "full_trajectory" in arrays and n:
+        nv = np.asarray(arrays["num_vertices"])
+        if nv.min() < 1 or nv.max() > dims["V"]:
+            problems.append(f"{where}: num_vertices outside [1, V = {dims['V']}]")
+        else:
+            full = arrays["full_trajectory"]
+            pad = [r for r in range(n) if np.any(full[r, :, int(nv[r]):] != 0.0)]
+            if pad:
+                problems.append(f"{where}: full_trajectory padding rows (>= num_vertices) not "
+                                f"zero in records {pad[:10]}")
+            hi = [r for r in range(n) if ("vertex_ids" in arrays and arrays["vertex_ids"][r].max() >= nv[r])
+                  or ("grasp_vertex_ids" in arrays and arrays["grasp_vertex_ids"][r].max() >= nv[r])]
+            if hi:
+                problems.append(f"{where}: vertex ids >= num_vertices in records {hi[:10]}")
+            if "trajectory" in arrays and "vertex_ids" in arrays:
+                off = [r for r in range(n) if not np.array_equal(
+                    full[r][:, np.asarray(arrays["vertex_ids"][r])], arrays["trajectory"][r])]
+                if off:
+                    problems.append(f"{where}: trajectory differs from full_trajectory at "
+                                    f"vertex_ids in records {off[:10]}")
     if "strings.json" in corrupt or "strings.json" not in files:
         if "strings.json" not in files:
             problems.append(f"{where}: strings.json not listed")
@@ -139,6 +160,8 @@ def validate_dataset(root: str) -> list[str]:
     try:
         rule = fmt.SplitRule.from_json(manifest["split"])
         dims = {k: int(manifest["dims"][k]) for k in ("F", "N", "K", "P")}
+        if "V" in manifest["dims"]:
+            dims["V"] = int(manifest["dims"]["V"])
         shards = list(manifest["shards"])
         config = manifest["config"]
     except (KeyError, TypeError, ValueError) as e:

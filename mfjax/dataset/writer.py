@@ -98,7 +98,7 @@ class ShardWriter:
         if meta.get("index") != int(index):
             return False
         d = self.shard_dir(index)
-        if set(meta.get("files", {})) != set(fmt.SHARD_FILES):
+        if set(meta.get("files", {})) != set(fmt.shard_files(meta.get("dims") or {})):
             return False
         for name, info in meta.get("files", {}).items():
             p = os.path.join(d, name)
@@ -112,8 +112,9 @@ class ShardWriter:
     def write(self, index: int, records: Sequence[dict[str, Any]] | dict[str, Any]) -> dict[str, Any]:
         """Validate and write `records` as shard `index` (atomically). Returns the shard meta.
 
-        Each record holds the array fields of `format.ARRAY_FIELDS` and the strings
-        `category`, `task_id`, `text`; the split is assigned from `garment_id`. A dict of
+        Each record holds the array fields of `format.ARRAY_FIELDS` (and optionally all of
+        `format.FULL_RES_FIELDS`, the same in every record) and the strings `category`,
+        `task_id`, `text`; the split is assigned from `garment_id`. A dict of
         fields stacked on a leading batch axis (e.g. a jitted generator's output, strings as
         lists) is accepted too.
         """
@@ -137,7 +138,7 @@ class ShardWriter:
             shutil.rmtree(tmp)
         os.makedirs(tmp)
         files: dict[str, dict[str, Any]] = {}
-        for name, (dtype, _) in fmt.ARRAY_FIELDS.items():
+        for name, (dtype, _) in fmt.array_fields(dims).items():
             arr = np.ascontiguousarray(np.stack([r[name] for r in checked]).astype(dtype, copy=False))
             path = os.path.join(tmp, f"{name}.npy")
             with open(path, "wb") as f:
@@ -211,7 +212,8 @@ class ShardWriter:
             "config_sha256": self.config_sha256,
             "seed": self.config.get("seed"),
             "dims": dims if dims is not None else {},
-            "fields": {name: {"dtype": d, "shape": list(s)} for name, (d, s) in fmt.ARRAY_FIELDS.items()},
+            "fields": {name: {"dtype": d, "shape": list(s)}
+                       for name, (d, s) in fmt.array_fields(dims or {}).items()},
             "string_fields": list(fmt.STRING_FIELDS),
             "split": self.split.to_json(),
             "num_records": int(sum(counts.values())),

@@ -32,12 +32,11 @@ import zlib
 from typing import Any, Sequence
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from mfjax import metrics, sim
-from mfjax.folding.plans import FoldTiming, plan_stage, stage_controls
-from mfjax.folding.program import GRASP_CAPACITY, SEPARATE_ITERATIONS, grasp_set
+from mfjax.folding.plans import FoldTiming
+from mfjax.folding.program import GRASP_CAPACITY, SEPARATE_ITERATIONS, plan_stage_inputs
 from mfjax.folding.stages import DEFAULT_SEQUENCE, SEQUENCES, task_id
 from mfjax.garments import procedural
 from mfjax.garments.garment import CATEGORIES
@@ -75,6 +74,8 @@ class GenConfig:
     num_points: points sampled per trajectory (the same vertex ids in every frame).
     test_every: garment id divisible by this -> test split (MetaFold's rule: 5).
     frames, steps_per_frame: FoldTiming of every stage (frames + 1 recorded per stage).
+    full_res: also record every mesh vertex per frame (`full_trajectory` [F + 1, V, 3],
+      padded with zeros to V = `full_res_capacity(config)`, and `num_vertices`).
     """
 
     garments: dict[str, int] = dataclasses.field(default_factory=lambda: dict(PAPER_GARMENTS))
@@ -86,6 +87,7 @@ class GenConfig:
     test_every: int = 5
     frames: int = 20
     steps_per_frame: int = 6
+    full_res: bool = False
 
     def __post_init__(self):
         for c, n in self.garments.items():
@@ -118,6 +120,8 @@ class GenConfig:
     def to_json(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["garments"] = {c: int(self.garments.get(c, 0)) for c in CATEGORIES}
+        if not self.full_res:  # absent unless on: datasets without it keep their config hash
+            del d["full_res"]
         return d
 
     @property
@@ -200,6 +204,12 @@ def base_capacities(config: GenConfig) -> dict[str, int]:
                 face_capacity=q * math.ceil(2.0 * v / q), edge_valence=VALENCE,
                 bend_valence=VALENCE, triangle_valence=VALENCE,
                 exclude_valence=EXCLUDE_VALENCE)
+
+
+def full_res_capacity(config: GenConfig) -> int:
+    """V, the vertex capacity the full-resolution trajectories are padded to (the same in
+    every shard: the base vertex capacity of the simulator models)."""
+    return base_capacities(config)["vertex_capacity"]
 
 
 def _natural_capacities(model: sim.ClothModel) -> dict[str, int]:
@@ -288,18 +298,13 @@ def prepare_shard(config: GenConfig, spec: ShardSpec, params: np.ndarray | None 
 # ----------------------------------------------------------------------------- device
 
 def _stage_inputs(model, state, keypoints, category: str, side: str, timing: FoldTiming):
-    """One garment's stage plan: controls [T, 2, 3] / [T, 2], grasp ids [2, K], active [2].
-
-    The first half of `program.fold_stage` (the rollout, shared by every category and
-    side, is compiled apart; see `_rollout_fn`); keep the two in step.
-    """
-    x0 = state.positions
-    plan = plan_stage(category, side, x0, keypoints, model.vertex_mask)
-    pos, on = stage_controls(plan, x0, timing, model.params.dt)
-    ids = jax.vmap(lambda p: grasp_set(x0, model.vertex_mask, p, model.params.grasp_radius))(
-        plan.grasp_points)
-    ids = jnp.where(plan.active[:, None], ids, -1)
-    return pos, on, ids, plan.grasp_points, plan.active
+    """One garment's stage plan: controls [T, 2, 3] / [T, 2], grasp ids [2, K], grasp
+    points [2, 3], active [2] (`program.plan_stage_inputs`, the planning half of
+    `program.fold_stage`; the rollout, shared by every category and side, is compiled
+    apart, see `_rollout_fn`)."""
+    inp = plan_stage_inputs(model, state, keypoints, category, side, timing)
+    return (inp.gripper_pos, inp.gripper_on, inp.grasp_vertex_ids, inp.plan.grasp_points,
+            inp.plan.active)
 
 
 @functools.lru_cache(maxsize=None)
@@ -468,11 +473,23 @@ class ShardFolder:
         allf = np.concatenate([x0[:, None], frames[:b]], axis=1)  # [b, F + 1, V, 3]
         traj = np.take_along_axis(allf, prep.point_ids[:, None, :, None], axis=2)
         paths = np.concatenate([grasp_points[:b, None], pos[:b, k - 1::k]], axis=1)  # [b, F+1, 2, 3]
-        out.stages[q].append(dict(
+        rec = dict(
             trajectory=traj.astype(np.float32),
             grasp_paths=np.swapaxes(paths, 1, 2).astype(np.float32),
             grasp_vertex_ids=np.asarray(gids[:b], np.int32),
-            active=np.asarray(active[:b], bool)))
+            active=np.asarray(active[:b], bool))
+        if self.config.full_res:
+            cap = full_res_capacity(self.config)
+            full = np.zeros(allf.shape[:2] + (cap, 3), np.float32)
+            for i, g in enumerate(prep.garments):
+                if g.num_vertices > cap:
+                    raise ValueError(
+                        f"shard {prep.spec.index}: garment {g.name!r} has {g.num_vertices} "
+                        f"vertices, more than the full-resolution capacity {cap} (raise "
+                        "VERTEX_SLACK or lower the resolution)")
+                full[i, :, :g.num_vertices] = allf[i, :, :g.num_vertices]
+            rec["full_trajectory"] = full
+        out.stages[q].append(rec)
         if s == len(prep.spec.sequences[q]) - 1:
             out.final.append(np.asarray(new_state.positions[:b], np.float32))
             out.error_bits.append(np.asarray(new_state.error_bits[:b], np.int32))
@@ -540,6 +557,9 @@ def shard_records(config: GenConfig, prep: PreparedShard, out: ShardOutput):
                     "task_id": tid,
                     "text": text,
                 })
+                if "full_trajectory" in st:
+                    records[-1]["full_trajectory"] = st["full_trajectory"][b]
+                    records[-1]["num_vertices"] = np.int32(v)
     stats["records"] = len(records)
     return records, stats
 

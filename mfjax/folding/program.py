@@ -46,6 +46,48 @@ def grasp_set(positions, vertex_mask, point, radius, capacity: int = GRASP_CAPAC
     return jnp.where(-neg < radius**2, idx, -1).astype(jnp.int32)
 
 
+@struct.dataclass
+class StageInputs:
+    """The oracle's plan of one stage, as the simulator and the dataset need it (one garment).
+
+    gripper_pos: float32 [T, 2, 3] and gripper_on: bool [T, 2], the controls of the
+      T = timing.num_steps simulator steps.
+    grasp_vertex_ids: int32 [2, GRASP_CAPACITY], -1 padded: the vertices within the grasp
+      radius of each active gripper's grasp point (nearest first).
+    plan: the FoldPlan (grasp points, targets, active).
+    """
+
+    gripper_pos: jax.Array
+    gripper_on: jax.Array
+    grasp_vertex_ids: jax.Array
+    plan: FoldPlan
+
+
+def plan_stage_inputs(model: sim.ClothModel, state: sim.ClothState, keypoints, category: str,
+                      side: str, timing: FoldTiming) -> StageInputs:
+    """Plans one heuristic fold stage for one garment from its current state.
+
+    The planning half of `fold_stage` (which then rolls the simulator out); the dataset
+    generator calls it on its own and compiles the rollout apart
+    (`mfjax.folding.generate`).
+
+    Args:
+      model, state: one garment's ClothModel and current ClothState.
+      keypoints: dict name -> int32 scalar vertex id.
+      category, side: static stage selector.
+      timing: FoldTiming (static).
+    Returns:
+      StageInputs.
+    """
+    x0 = state.positions
+    plan = plan_stage(category, side, x0, keypoints, model.vertex_mask)
+    pos, on = stage_controls(plan, x0, timing, model.params.dt)
+    ids = jax.vmap(lambda p: grasp_set(x0, model.vertex_mask, p, model.params.grasp_radius))(
+        plan.grasp_points)
+    ids = jnp.where(plan.active[:, None], ids, -1)
+    return StageInputs(gripper_pos=pos, gripper_on=on, grasp_vertex_ids=ids, plan=plan)
+
+
 def fold_stage(model: sim.ClothModel, state: sim.ClothState, keypoints, category: str,
                side: str, timing: FoldTiming, self_collision: bool = True):
     """Runs one heuristic fold stage for one garment.
@@ -59,18 +101,15 @@ def fold_stage(model: sim.ClothModel, state: sim.ClothState, keypoints, category
       (new state, StageResult).
     """
     x0 = state.positions
-    plan = plan_stage(category, side, x0, keypoints, model.vertex_mask)
-    pos, on = stage_controls(plan, x0, timing, model.params.dt)
-    controls = sim.Control(gripper_pos=pos, gripper_on=on)
+    inp = plan_stage_inputs(model, state, keypoints, category, side, timing)
+    pos, plan = inp.gripper_pos, inp.plan
+    controls = sim.Control(gripper_pos=pos, gripper_on=inp.gripper_on)
     state, frames = sim.rollout(model, state, controls, timing.steps_per_frame, self_collision)
     frames = jnp.concatenate([x0[None], frames], axis=0)
     k = timing.steps_per_frame
     paths = jnp.concatenate([plan.grasp_points[None], pos[k - 1::k]], axis=0)  # [F+1, 2, 3]
-    ids = jax.vmap(lambda p: grasp_set(x0, model.vertex_mask, p, model.params.grasp_radius))(
-        plan.grasp_points)
-    ids = jnp.where(plan.active[:, None], ids, -1)
     return state, StageResult(frames=frames, grasp_paths=jnp.swapaxes(paths, 0, 1),
-                              grasp_vertex_ids=ids, plan=plan)
+                              grasp_vertex_ids=inp.grasp_vertex_ids, plan=plan)
 
 
 @functools.lru_cache(maxsize=None)
