@@ -2,7 +2,7 @@
 
   python -m experiments.bench_gen [--garments-per-category N | --garments CAT=N,... | --paper]
                                   [--resolution R] [--batch B[,B2..]] [--devices N[,N2..]]
-                                  [--variants all|default] [--workers W]
+                                  [--variants all|default] [--workers W] [--oracle-report]
 
 Runs the real generator (`mfjax.folding.generate.generate_dataset`: meshing, folding on
 every local device, metrics, checksummed shards) into a temporary directory and prints one
@@ -54,6 +54,10 @@ def parse_args(argv=None):
                         "1,8) runs each, for the scaling efficiency")
     p.add_argument("--keep", default=None, help="write the dataset here instead of a temp dir")
     p.add_argument("--compile-cache", default=None)
+    p.add_argument("--oracle-report", action="store_true",
+                   help="also print one JSON line per run with the oracle's success per "
+                        "category and per fold sequence, and the rectangularity / area-ratio "
+                        "quartiles and failure causes (from the dataset's sampled points)")
     return p.parse_args(argv)
 
 
@@ -103,13 +107,69 @@ def main(argv=None) -> int:
                                    variants=args.variants, seed=args.seed, frames=args.frames,
                                    steps_per_frame=args.steps_per_frame,
                                    num_points=args.num_points)
-            line = run_one(gen, config, local[:nd], workers, args.keep, compile_s)
+            report = [] if args.oracle_report else None
+            line = run_one(gen, config, local[:nd], workers, args.keep, compile_s, report)
             print(json.dumps(line), flush=True)
+            if report:
+                print(json.dumps(report[0]), flush=True)
     return 0
 
 
-def run_one(gen, config, devices, workers, keep, compile_s) -> dict:
-    """One generation into a temporary directory (or `keep`); the JSON line's fields."""
+def oracle_report(root: str) -> dict:
+    """The oracle's quality in a finalized dataset, per category and per fold sequence.
+
+    A sequence is a run of records of one garment starting at stage 0. Its success is the
+    records' `success` flag (the generator's `metrics.success` on every mesh vertex); the
+    rectangularity and area ratio quoted here are recomputed from the sampled points
+    (first frame of stage 0 vs last frame of the last stage), to say why folds fail.
+    """
+    import numpy as np
+
+    from mfjax import metrics
+    from mfjax.dataset import TrajectoryDataset
+    ds = TrajectoryDataset(root, split="all")
+    r = ds.get(np.arange(len(ds)), fields=["stage", "garment_id", "success", "category",
+                                           "task_id"])
+    seqs, cur = [], None
+    for j in range(len(ds)):
+        if int(r["stage"][j]) == 0 or cur is None or int(r["garment_id"][j]) != cur["g"]:
+            cur = {"g": int(r["garment_id"][j]), "rows": []}
+            seqs.append(cur)
+        cur["rows"].append(j)
+    per: dict = {}
+    for sq in seqs:
+        first, last = sq["rows"][0], sq["rows"][-1]
+        cat = str(r["category"][first])
+        name = ",".join(str(r["task_id"][j]).split("/")[1] for j in sq["rows"])
+        a = ds.get(first, fields=["trajectory"])["trajectory"][0]
+        b = ds.get(last, fields=["trajectory"])["trajectory"][-1]
+        m = metrics.fold_metrics(cat, a, b)
+        e = per.setdefault(cat, {"ok": [], "rect": [], "area": [], "by": {}})
+        e["ok"].append(bool(r["success"][first]))
+        e["rect"].append(m["rectangularity"])
+        e["area"].append(m["area_ratio"])
+        e["by"].setdefault(name, []).append(bool(r["success"][first]))
+    out = {}
+    for cat, e in sorted(per.items()):
+        th = metrics.SUCCESS_THRESHOLDS[cat]
+        rect, area = np.asarray(e["rect"]), np.asarray(e["area"])
+        q = lambda x: [round(float(v), 3) for v in np.quantile(x, [0.0, 0.25, 0.5, 0.75, 1.0])]  # noqa: E731
+        out[cat] = {"sequences": len(e["ok"]), "success": round(float(np.mean(e["ok"])), 4),
+                    "by_sequence": {k: {"n": len(v), "success": round(float(np.mean(v)), 4)}
+                                    for k, v in sorted(e["by"].items())},
+                    "rectangularity_quartiles": q(rect), "area_ratio_quartiles": q(area),
+                    "points_fail_rectangularity": int(np.sum(rect < th["min_rectangularity"])),
+                    "points_fail_area_ratio": int(np.sum(area > th["max_area_ratio"])),
+                    "thresholds": dict(th)}
+    return {"bench": "oracle", "per_category": out,
+            "criterion": "success = rectangularity >= min_rectangularity and area_ratio <= "
+                         "max_area_ratio (mfjax.metrics.SUCCESS_THRESHOLDS), whole sequence"}
+
+
+def run_one(gen, config, devices, workers, keep, compile_s, report=None) -> dict:
+    """One generation into a temporary directory (or `keep`); the JSON line's fields.
+    With a list `report`, the dataset's `oracle_report` (plus device and config) is
+    appended to it."""
     import jax
     compile_s["total"] = compile_s["backend"] = 0.0
     root = keep or tempfile.mkdtemp(prefix="mfjax-bench-gen-")
@@ -123,6 +183,10 @@ def run_one(gen, config, devices, workers, keep, compile_s) -> dict:
         manifest = gen.finalize_dataset(config, root, wait_timeout=0)
         wall = time.time() - t0
         size = sum(os.path.getsize(os.path.join(d, f)) for d, _, fs in os.walk(root) for f in fs)
+        if report is not None:
+            report.append({**oracle_report(root), "device_kind": devices[0].device_kind,
+                           "resolution": config.resolution, "variants": config.variants,
+                           "seed": config.seed})
     finally:
         if not keep:
             shutil.rmtree(root, ignore_errors=True)
