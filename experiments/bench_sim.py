@@ -1,6 +1,7 @@
 """Benchmark of the XPBD cloth simulator (and, with --vs-mujoco, MuJoCo C flexcomp).
 
   python -m experiments.bench_sim [--batch B ...] [--vs-mujoco] [--quick] [--garments]
+  python -m experiments.bench_sim --oracle 8 [--solvers jacobi,gauss_seidel]
 
 Prints one JSON object per line: device kind, batch, vertices per garment, substeps,
 iterations, self-collision on/off, compile seconds (apart from the run), simulated
@@ -99,6 +100,31 @@ def bench_mujoco(num_vertices: int, selfcollide: bool, seconds: float):
               stable=bool(np.all(np.isfinite(z)) and z.min() > -0.02 and z.max() < 0.2))
 
 
+def oracle_success(per_category: int, solvers, resolution: int, seed: int = 0):
+  """Oracle fold success (default sequences) per category for each stretch solver.
+
+  The same garments (seed, resolution) are folded by `fold_sequence_host` under each
+  solver and judged by `mfjax.metrics.success`. Yields one dict per (solver, category).
+  """
+  from mfjax import metrics
+  from mfjax.folding import DEFAULT_SEQUENCE, fold_sequence_host
+  from mfjax.garments import sample_garments
+  for solver in solvers:
+    params = sim.SimParams(stretch_solver=solver)
+    for category, sides in DEFAULT_SEQUENCE.items():
+      gs = sample_garments(seed, category, per_category, resolution=resolution)
+      t0 = time.perf_counter()
+      _, final, counts, bits = fold_sequence_host(gs, sides, params)
+      ok = [bool(metrics.success(category, g.vertices, final[b, :counts[b]]))
+            for b, g in enumerate(gs)]
+      yield dict(oracle=category, stretch_solver=solver, garments=len(gs),
+                 resolution=resolution, success=round(float(np.mean(ok)), 3),
+                 per_garment=[int(o) for o in ok],
+                 error_bits=sim.describe_errors(int(np.bitwise_or.reduce(bits))),
+                 wall_s=round(time.perf_counter() - t0, 1),
+                 device=jax.devices()[0].device_kind)
+
+
 def main(argv=None):
   ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   ap.add_argument("--batch", type=int, nargs="*", default=None)
@@ -108,7 +134,16 @@ def main(argv=None):
   ap.add_argument("--garments", action="store_true",
                   help="procedural T-shirts instead of the two-layer grid cloth")
   ap.add_argument("--side", type=int, default=32, help="grid cloth side (2 side^2 - 2 side verts)")
+  ap.add_argument("--oracle", type=int, default=0,
+                  help="fold N garments per category (default sequences) under each of "
+                       "--solvers and print the oracle success; skips the speed runs")
+  ap.add_argument("--solvers", default="jacobi,gauss_seidel")
+  ap.add_argument("--resolution", type=int, default=600, help="vertices per garment (--oracle)")
   args = ap.parse_args(argv)
+  if args.oracle:
+    for r in oracle_success(args.oracle, args.solvers.split(","), args.resolution):
+      print(json.dumps(r), flush=True)
+    return
   gpu = jax.devices()[0].platform != "cpu"
   batches = args.batch or ([1024, 4096] if gpu else [16])
   steps = args.steps or (30 if args.quick else 60)

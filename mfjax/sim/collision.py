@@ -90,40 +90,56 @@ def build_neighbours(x: jax.Array, vertex_mask: jax.Array, exclude_nbr: jax.Arra
     excluded slots), cell_overflow bool [], nbr_overflow bool [], max_cell int32 [],
     max_nbr int32 [] (the occupancies needed, for reallocation).
   """
-  v = x.shape[0]
+  nbr, nbr_mask, *rest = build_neighbours_slot_major(
+      x.T, vertex_mask, exclude_nbr.T, cutoff, cell_capacity, neighbour_capacity)
+  return (nbr.T, nbr_mask.T, *rest)
+
+
+def build_neighbours_slot_major(x: jax.Array, vertex_mask: jax.Array, exclude_nbr: jax.Array,
+                                cutoff: jax.Array, cell_capacity: int,
+                                neighbour_capacity: int):
+  """`build_neighbours` on the solver's layouts: x float32 [3, V], exclude_nbr int32
+  [Kx, V]; returns nbr int32 [K, V] and nbr_mask bool [K, V] (the same lists, transposed)
+  and the same flags.
+
+  Every stage works on [slots, V] blocks (vectorised along V): the 9 x M candidates of
+  each vertex in row-major (row, slot) order, compacted by a prefix sum.
+  """
+  v = x.shape[1]
   m, k = cell_capacity, neighbour_capacity
   ids = jnp.arange(v, dtype=jnp.int32)
-  cell = jnp.floor(x / cutoff).astype(jnp.int32)
-  key = jnp.where(vertex_mask, _cell_key(cell, jnp), jnp.int32(2 ** 31 - 1))
+  cell = jnp.floor(x / cutoff).astype(jnp.int32)                           # [3, V]
+  key = jnp.where(vertex_mask, _cell_key(cell.T, jnp), jnp.int32(2 ** 31 - 1))
   order = jnp.argsort(key).astype(jnp.int32)
   skey = key[order]
-  rows = cell[:, None, :] + jnp.concatenate(
-      [jnp.zeros((9, 1), jnp.int32), jnp.asarray(_ROWS)], axis=1)[None]    # [V, 9, 3]
+  rows = cell.T[None, :, :] + jnp.concatenate(
+      [jnp.zeros((9, 1), jnp.int32), jnp.asarray(_ROWS)], axis=1)[:, None]  # [9, V, 3]
   lo = _cell_key(rows - jnp.array([1, 0, 0], jnp.int32), jnp)
   hi = _cell_key(rows + jnp.array([1, 0, 0], jnp.int32), jnp)
-  start = jnp.searchsorted(skey, lo.reshape(-1), side="left").reshape(v, 9).astype(jnp.int32)
-  stop = jnp.searchsorted(skey, hi.reshape(-1), side="right").reshape(v, 9).astype(jnp.int32)
-  count = jnp.where(vertex_mask[:, None], stop - start, 0)
+  start = jnp.searchsorted(skey, lo.reshape(-1), side="left").reshape(9, v).astype(jnp.int32)
+  stop = jnp.searchsorted(skey, hi.reshape(-1), side="right").reshape(9, v).astype(jnp.int32)
+  count = jnp.where(vertex_mask[None], stop - start, 0)
   max_cell = jnp.max(count)
-  slot = start[..., None] + jnp.arange(m, dtype=jnp.int32)                 # [V, 9, M]
-  valid = jnp.arange(m) < count[..., None]
-  cand = order[jnp.clip(slot, 0, v - 1)]
-  valid &= cand != ids[:, None, None]
-  d2 = jnp.sum((x[cand] - x[:, None, None, :]) ** 2, axis=-1)
+  slot = start[:, None, :] + jnp.arange(m, dtype=jnp.int32)[None, :, None]  # [9, M, V]
+  valid = jnp.arange(m)[None, :, None] < count[:, None, :]
+  cand = order[jnp.clip(slot, 0, v - 1)].reshape(9 * m, v)
+  valid = valid.reshape(9 * m, v) & (cand != ids[None])
+  d2 = 0.0
+  for r in range(3):   # 1-D gathers per coordinate (x[:, cand] is a 4x slower 2-D gather)
+    d2 = d2 + (x[r][cand] - x[r][None]) ** 2
   valid &= d2 < cutoff * cutoff
-  cand = cand.reshape(v, -1)
-  valid = valid.reshape(v, -1)
 
-  pos = jnp.cumsum(valid, axis=1, dtype=jnp.int32) - 1
-  total = pos[:, -1] + 1
+  pos = jnp.cumsum(valid, axis=0, dtype=jnp.int32) - 1                     # [9M, V]
+  total = pos[-1] + 1
   max_nbr = jnp.max(total)
   dest = jnp.where(valid & (pos < k), pos, k)
-  nbr = jnp.broadcast_to(ids[:, None], (v, k + 1))
-  nbr = nbr.at[ids[:, None], dest].set(cand, mode="drop")[:, :k]
-  filled = jnp.arange(k) < jnp.minimum(total, k)[:, None]
-  excluded = jnp.any(nbr[:, :, None] == exclude_nbr[:, None, :], axis=-1)
-  nbr_mask = filled & ~excluded
-  return nbr, nbr_mask, max_cell > m, max_nbr > k, max_cell, max_nbr
+  nbr = jnp.broadcast_to(ids[None], (k + 1, v))
+  nbr = nbr.at[dest, ids[None]].set(cand, mode="drop")[:k]
+  filled = jnp.arange(k)[:, None] < jnp.minimum(total, k)[None]
+  excluded = jnp.zeros((k, v), bool)
+  for e in range(exclude_nbr.shape[0]):
+    excluded |= nbr == exclude_nbr[e][None]
+  return nbr, filled & ~excluded, max_cell > m, max_nbr > k, max_cell, max_nbr
 
 
 def collision_corrections(x: jax.Array, x0: jax.Array, w: jax.Array, nbr: jax.Array,
@@ -134,27 +150,32 @@ def collision_corrections(x: jax.Array, x0: jax.Array, w: jax.Array, nbr: jax.Ar
   Args:
     x: float32 [3, V] current positions (structure of arrays); x0: float32 [3, V]
       positions at substep start.
-    w: float32 [V] inverse masses; nbr, nbr_mask: the neighbour list [V, K].
+    w: float32 [V] inverse masses.
+    nbr, nbr_mask: the neighbour list slot-major, int32 / bool [K, V] (the transpose of
+      `build_neighbours`' lists): one 1-D gather per slot, summed slot by slot.
     distance: collision distance; friction: Coulomb coefficient between layers.
   Returns:
     (dx float32 [3, V], count float32 [V] active contacts).
   """
-  wj = w[nbr]
-  wi = w[:, None]
-  d = x[:, :, None] - x[:, nbr]                    # [3, V, K]
-  dist = safe_norm(d, axis=0)
-  pen = distance - dist
-  wsum = wi + wj
-  active = nbr_mask & (pen > 0.0) & (wsum > 0.0)
-  share = jnp.where(active, wi / jnp.where(active, wsum, 1.0), 0.0)
-  n = d / dist[None]
   disp = x - x0
-  rel = disp[:, :, None] - disp[:, nbr]
-  rel_t = rel - jnp.sum(rel * n, axis=0, keepdims=True) * n
-  t_len = safe_norm(rel_t, axis=0)
-  frac = jnp.minimum(1.0, friction * jnp.maximum(pen, 0.0) / t_len)
-  dx = jnp.sum((share * pen)[None] * n - (share * frac)[None] * rel_t, axis=2)
-  count = jnp.sum(active & (wi > 0.0), axis=1).astype(x.dtype)
+  free = w > 0.0
+  dx = jnp.zeros_like(x)
+  count = jnp.zeros_like(w)
+  for k in range(nbr.shape[0]):
+    j = nbr[k]
+    d = x - x[:, j]                                # [3, V]
+    dist = safe_norm(d, axis=0)
+    pen = distance - dist
+    wsum = w + w[j]
+    active = nbr_mask[k] & (pen > 0.0) & (wsum > 0.0)
+    share = jnp.where(active, w / jnp.where(active, wsum, 1.0), 0.0)
+    n = d / dist[None]
+    rel = disp - disp[:, j]
+    rel_t = rel - jnp.sum(rel * n, axis=0, keepdims=True) * n
+    t_len = safe_norm(rel_t, axis=0)
+    frac = jnp.minimum(1.0, friction * jnp.maximum(pen, 0.0) / t_len)
+    dx = dx + (share * pen)[None] * n - (share * frac)[None] * rel_t
+    count = count + (active & free).astype(x.dtype)
   return dx, count
 
 
@@ -171,8 +192,9 @@ def separate(model, x: jax.Array, iterations: int = 30) -> jax.Array:
   """
   p = model.params
   cutoff = p.collision_distance + p.collision_skin
-  nbr, nbr_mask, *_ = build_neighbours(x, model.vertex_mask, model.exclude_nbr, cutoff,
-                                       model.cell_capacity, model.neighbour_capacity)
+  nbr, nbr_mask, *_ = build_neighbours_slot_major(
+      x.T, model.vertex_mask, model.exclude_nbr.T, cutoff, model.cell_capacity,
+      model.neighbour_capacity)
   w = model.inv_mass
 
   def body(_, xs):

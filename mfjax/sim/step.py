@@ -19,11 +19,12 @@ from mfjax.sim.state import (CELL_OVERFLOW, NEIGHBOUR_OVERFLOW, NONFINITE, SKIN_
                              ClothState, Control)
 
 
-def _solve(model, x, x0, w, nbr, nbr_mask, tdist, tanchor, h, self_collision):
+def _solve(model, lists, x, x0, w, nbr, nbr_mask, tdist, tanchor, h, self_collision):
   p = model.params
   om = p.relaxation
-  lam_e = jnp.zeros_like(model.edge_rest)
-  lam_b = jnp.zeros_like(model.bend_rest)
+  edge_nbr, edge_rest, edge_mask, bend_nbr, bend_rest, bend_mask = lists
+  lam_e = jnp.zeros_like(edge_rest)
+  lam_b = jnp.zeros_like(bend_rest)
   gauss_seidel = p.stretch_solver == "gauss_seidel"
   if gauss_seidel:
     lam_e = jnp.zeros_like(model.colour_rest)
@@ -33,14 +34,13 @@ def _solve(model, x, x0, w, nbr, nbr_mask, tdist, tanchor, h, self_collision):
         x, lam_e = stretch.coloured_sweep(x, w, model.colour_nbr, model.colour_rest,
                                           model.colour_mask, p.stretch_compliance / h**2, lam_e)
       dxb, cb, lam_b = stretch.distance_corrections(
-          x, w, model.bend_nbr, model.bend_rest, model.bend_mask, p.bend_compliance / h**2, lam_b)
+          x, w, bend_nbr, bend_rest, bend_mask, p.bend_compliance / h**2, lam_b)
       x = x + om * (dxb / jnp.maximum(cb, 1.0)[None])
     else:
       dxe, ce, lam_e = stretch.distance_corrections(
-          x, w, model.edge_nbr, model.edge_rest, model.edge_mask, p.stretch_compliance / h**2,
-          lam_e)
+          x, w, edge_nbr, edge_rest, edge_mask, p.stretch_compliance / h**2, lam_e)
       dxb, cb, lam_b = stretch.distance_corrections(
-          x, w, model.bend_nbr, model.bend_rest, model.bend_mask, p.bend_compliance / h**2, lam_b)
+          x, w, bend_nbr, bend_rest, bend_mask, p.bend_compliance / h**2, lam_b)
       x = x + om * (dxe / jnp.maximum(ce, 1.0)[None] + dxb / jnp.maximum(cb, 1.0)[None])
     if p.tether_iterations:
       x = tether.project_tethers(x, w, tdist, tanchor)
@@ -87,6 +87,10 @@ def step(model, state: ClothState, control: Control, self_collision: bool = True
   offset_t = offset.T
   vmask = model.vertex_mask[None]
   num_real = jnp.maximum(jnp.sum(model.vertex_mask), 1)
+  # Incidence lists slot-major ([K, V]) for the solver passes.
+  exclude_t = model.exclude_nbr.T
+  lists = (model.edge_nbr.T, model.edge_rest.T, model.edge_mask.T, model.bend_nbr.T,
+           model.bend_rest.T, model.bend_mask.T)
 
   # Inside the substeps positions and velocities are structure-of-arrays [3, V].
   def substep(carry, s):
@@ -98,7 +102,7 @@ def step(model, state: ClothState, control: Control, self_collision: bool = True
     too_fast = speed > p.max_speed
     v = jnp.where(too_fast[None], v * (p.max_speed / speed)[None], v)
     xp = grasp.kinematic_positions(x + h * v, owner, offset_t, gp)
-    xn = _solve(model, xp, x, w, nbr, nbr_mask, tdist, tanchor, h, self_collision)
+    xn = _solve(model, lists, xp, x, w, nbr, nbr_mask, tdist, tanchor, h, self_collision)
     v = (xn - x) * (decay / h)
     bad = jnp.any(too_fast) | ~jnp.all(jnp.isfinite(xn))
     bits = bits | jnp.where(bad, NONFINITE, 0)
@@ -114,15 +118,15 @@ def step(model, state: ClothState, control: Control, self_collision: bool = True
     x, v, bits, max_cell, max_nbr = carry
     num = x.shape[1]
     if self_collision:
-      nbr, nbr_mask, cov, nov, mc, mn = collision.build_neighbours(
-          x.T, model.vertex_mask, model.exclude_nbr, cutoff, model.cell_capacity,
+      nbr, nbr_mask, cov, nov, mc, mn = collision.build_neighbours_slot_major(
+          x, model.vertex_mask, exclude_t, cutoff, model.cell_capacity,
           model.neighbour_capacity)
       bits = bits | jnp.where(cov, CELL_OVERFLOW, 0) | jnp.where(nov, NEIGHBOUR_OVERFLOW, 0)
       max_cell = jnp.maximum(max_cell, mc)
       max_nbr = jnp.maximum(max_nbr, mn)
     else:
-      nbr = jnp.zeros((num, 1), jnp.int32)
-      nbr_mask = jnp.zeros((num, 1), bool)
+      nbr = jnp.zeros((1, num), jnp.int32)
+      nbr_mask = jnp.zeros((1, num), bool)
     (x, v, bits, *_), _ = jax.lax.scan(
         substep, (x, v, bits, nbr, nbr_mask, x), c * every + jnp.arange(every))
     return (x, v, bits, max_cell, max_nbr), None

@@ -32,30 +32,38 @@ def distance_corrections(x: jax.Array, w: jax.Array, nbr: jax.Array, rest: jax.A
                          lam: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
   """Per-vertex XPBD corrections of distance constraints |x_i - x_j| = rest_ij.
 
-  Positions are structure-of-arrays inside the solver ([3, V]: the gathered [3, V, K]
-  blocks vectorise along K, 2-3x faster on the CPU than [V, K, 3]).
+  Positions are structure-of-arrays inside the solver ([3, V]) and the incidence lists
+  slot-major ([K, V]): each slot is one 1-D gather and elementwise work along V, summed
+  slot by slot (on the CPU 3x faster than one [3, V, K] block, which XLA does not
+  vectorise along a short K axis).
 
   Args:
     x: float32 [3, V] positions.
     w: float32 [V] inverse masses (0 = fixed or kinematic).
-    nbr: int32 [V, K] neighbour ids; rest: float32 [V, K]; mask: bool [V, K].
+    nbr: int32 [K, V] neighbour ids (slot-major, e.g. `model.edge_nbr.T`);
+    rest: float32 [K, V]; mask: bool [K, V].
     alpha_tilde: compliance / h^2 (scalar).
-    lam: float32 [V, K] Lagrange multipliers accumulated in this substep.
+    lam: float32 [K, V] Lagrange multipliers accumulated in this substep.
   Returns:
     (dx float32 [3, V] summed corrections, count float32 [V] active constraints,
-     new lam float32 [V, K]).
+     new lam float32 [K, V]).
   """
-  d = x[:, nbr] - x[:, :, None]                    # [3, V, K]
-  wj = w[nbr]
-  dist = safe_norm(d, axis=0)
-  c = dist - rest
-  wi = w[:, None]
-  denom = wi + wj + alpha_tilde
-  active = mask & (denom > 0.0)
-  dlam = jnp.where(active, (c - alpha_tilde * lam) / jnp.where(active, denom, 1.0), 0.0)
-  dx = jnp.sum((wi * dlam / dist)[None] * d, axis=2)
-  count = jnp.sum(active & (wi > 0.0), axis=1).astype(x.dtype)
-  return dx, count, lam + dlam
+  dx = jnp.zeros_like(x)
+  count = jnp.zeros_like(w)
+  lams = []
+  free = w > 0.0
+  for k in range(nbr.shape[0]):
+    j = nbr[k]
+    d = x[:, j] - x                                # [3, V]
+    dist = safe_norm(d, axis=0)
+    c = dist - rest[k]
+    denom = w + w[j] + alpha_tilde
+    active = mask[k] & (denom > 0.0)
+    dlam = jnp.where(active, (c - alpha_tilde * lam[k]) / jnp.where(active, denom, 1.0), 0.0)
+    dx = dx + (w * dlam / dist)[None] * d
+    count = count + (active & free).astype(x.dtype)
+    lams.append(lam[k] + dlam)
+  return dx, count, jnp.stack(lams)
 
 
 def edge_strain(x: jax.Array, edges: jax.Array, edge_mask: jax.Array,

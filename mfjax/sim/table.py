@@ -11,7 +11,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from mfjax.sim.stretch import safe_norm
+from mfjax.sim.stretch import _TINY
 
 
 def table_contact(x: jax.Array, x0: jax.Array, w: jax.Array, height, mu_static,
@@ -27,10 +27,12 @@ def table_contact(x: jax.Array, x0: jax.Array, w: jax.Array, height, mu_static,
   """
   pen = height - x[2]
   touching = (pen > 0.0) & (w > 0.0)
-  dxy = x[:2] - x0[:2]
-  t = safe_norm(dxy, axis=0)
+  d = x - x0
+  t = jnp.sqrt(jnp.maximum(d[0] * d[0] + d[1] * d[1], _TINY))
   static = t < mu_static * pen
   keep = jnp.where(static, 0.0, 1.0 - jnp.minimum(1.0, mu_kinetic * pen / t))
-  xy = jnp.where(touching[None], x0[:2] + keep[None] * dxy, x[:2])
-  z = jnp.where(touching, height, x[2])
-  return jnp.concatenate([xy, z[None]], axis=0)
+  # Rows selected by `where` rather than sliced and concatenated: XLA's CPU fusion of a
+  # concatenate re-evaluates the producer of x (the contact solve) per row, 3x slower.
+  row = jnp.arange(3)[:, None]
+  contact = jnp.where(row == 2, height, x0 + keep[None] * d)
+  return jnp.where(touching[None], contact, x)
