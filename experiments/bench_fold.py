@@ -1,0 +1,90 @@
+"""Time the closed-loop fold after compilation: one garment, and batches of garments.
+
+  python -m experiments.bench_fold [--category short-sleeve] [--batches 1 64] [--repeats 1]
+
+Prints one JSON line per batch size with "device", "what": "closed_loop", the garments in
+the batch, their (padded) vertex count, the stages, the first call's seconds (compilation
++ run), the median seconds of the repeated calls (the same garments, so nothing
+recompiles) and garments folded per minute. The shipped checkpoints are used unless
+--cvae/--contact name others; the instruction is the category's default stage order.
+Goals (issue 8): a T-shirt's three-stage fold in <= 30 s on the 2-core CPU after
+compilation; >= 100 garments per minute on one H100.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(prog="python -m experiments.bench_fold", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--category", default="short-sleeve")
+    p.add_argument("--batches", type=int, nargs="+", default=[1])
+    p.add_argument("--repeats", type=int, default=1, help="timed calls after the first")
+    p.add_argument("--resolution", type=int, default=2000)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--cvae")
+    p.add_argument("--contact")
+    p.add_argument("--embeddings", help=".npz of text embeddings (machines without MiniLM)")
+    p.add_argument("--oracle", action="store_true", help="also time the heuristic oracle")
+    return p.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    import jax
+    from mfjax.control import episode
+    from mfjax.control.closed_loop import LoopConfig
+    from mfjax.garments import CATEGORIES, sample_garments
+    from mfjax.language import stages_for
+
+    if args.category not in CATEGORIES:
+        raise SystemExit(f"unknown category {args.category!r}; expected one of {CATEGORIES}")
+    if args.repeats < 1 or min(args.batches) < 1:
+        raise SystemExit("--repeats and --batches must be >= 1")
+    encoder = None
+    if args.embeddings:
+        from mfjax.training.cvae import EmbeddingTable
+        encoder = EmbeddingTable(args.embeddings)
+    device = f"{jax.devices()[0].device_kind} x{len(jax.devices())}"
+    planner = episode.load_planner(args.cvae, args.contact)
+    task_ids = list(stages_for(args.category))
+    stages = episode.stages_from_tasks(task_ids, encoder)
+    config = LoopConfig().validate()
+    for b in args.batches:
+        garments = sample_garments(args.seed, args.category, b, resolution=args.resolution)
+        t0 = time.perf_counter()
+        out = episode.run_closed_loop(planner, garments, stages, seed=args.seed, config=config)
+        jax.block_until_ready(out["final"])
+        first = time.perf_counter() - t0
+        times = []
+        for r in range(args.repeats):
+            t0 = time.perf_counter()
+            out = episode.run_closed_loop(planner, garments, stages, seed=args.seed + 1 + r,
+                                          config=config)
+            jax.block_until_ready(out["final"])
+            times.append(time.perf_counter() - t0)
+        sec = statistics.median(times)
+        line = {"device": device, "what": "closed_loop", "category": args.category,
+                "stages": task_ids, "garments": b,
+                "vertices": int(max(g.num_vertices for g in garments)),
+                "first_call_s": round(first, 2), "seconds": round(sec, 3),
+                "seconds_per_garment": round(sec / b, 3),
+                "garments_per_min": round(60.0 * b / sec, 1)}
+        if args.oracle:
+            t0 = time.perf_counter()
+            episode.run_oracle(garments, task_ids)
+            line["oracle_first_call_s"] = round(time.perf_counter() - t0, 2)
+            t0 = time.perf_counter()
+            episode.run_oracle(garments, task_ids)
+            line["oracle_seconds"] = round(time.perf_counter() - t0, 3)
+        print(json.dumps(line), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
