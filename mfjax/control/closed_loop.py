@@ -15,6 +15,14 @@ keep the same grasp (MetaFold's rule) and follow the new plan of the held point.
 Everything is one pure function of one garment (`fold_closed_loop`); `jit` it, and `vmap`
 it over garments for an evaluation. The ablations of the paper's Table III are switches
 of `LoopConfig` (all static).
+
+Hardware switches (`LoopConfig.robot`, `.observe`): with `robot="arm"` two xArm6 arms
+execute the grippers' waypoints (`mfjax.robot.loop`: arms assigned at a stage's first
+plan, IK joint paths within joint and speed limits, the simulator's grippers at the arms'
+fingertips, the links collision capsules for the cloth, unreachable grasps skipped and
+every unreachable / colliding waypoint counted); with `observe="camera"` each plan sees
+the partial point cloud of a top-down D435 (`mfjax.perception.observe`) instead of fixed
+vertex ids, and a held grasp is the observed point nearest its gripper.
 """
 
 from __future__ import annotations
@@ -30,6 +38,8 @@ from mfjax.control import contact as contact_sel
 from mfjax.models import trajectory_cvae
 
 MODES = ("full", "next_step", "no_contact", "open_loop")
+ROBOTS = ("floating", "arm")
+OBSERVATIONS = ("vertices", "camera")
 
 
 @struct.dataclass
@@ -45,6 +55,12 @@ class LoopConfig:
       among the most-moving points: the paper's w/o MF); "open_loop" (plan once per stage).
     num_samples: contact-ensemble size.
     done_motion: metres; a stage is done when the plan moves no point more than this.
+    robot: "floating" (grippers go where they are told) or "arm" (two xArm6 execute them;
+      `fold_closed_loop` then needs `arm_setup`).
+    observe: "vertices" (fixed mesh vertex ids) or "camera" (a rendered partial cloud;
+      needs `camera`).
+    arm_splits: capsule push-outs of the cloth per simulator step (divides the substeps).
+    camera_tile: raster tile (pixels) of the camera's z-buffer (`perception.tile_for`).
     """
 
     replan_frames: int = struct.field(pytree_node=False, default=10)
@@ -54,10 +70,20 @@ class LoopConfig:
     mode: str = struct.field(pytree_node=False, default="full")
     num_samples: int = struct.field(pytree_node=False, default=160)
     done_motion: float = struct.field(pytree_node=False, default=0.02)
+    robot: str = struct.field(pytree_node=False, default="floating")
+    observe: str = struct.field(pytree_node=False, default="vertices")
+    arm_splits: int = struct.field(pytree_node=False, default=3)
+    camera_tile: int = struct.field(pytree_node=False, default=16)
 
     def validate(self) -> "LoopConfig":
         if self.mode not in MODES:
             raise ValueError(f"LoopConfig.mode must be one of {MODES}, got {self.mode!r}")
+        if self.robot not in ROBOTS:
+            raise ValueError(f"LoopConfig.robot must be one of {ROBOTS}, got {self.robot!r}")
+        if self.observe not in OBSERVATIONS:
+            raise ValueError(f"LoopConfig.observe must be one of {OBSERVATIONS}, got {self.observe!r}")
+        if self.arm_splits < 1 or self.camera_tile < 1:
+            raise ValueError("LoopConfig.arm_splits and camera_tile must be >= 1")
         if not 1 <= self.replan_frames <= 20:
             raise ValueError(f"replan_frames must be in 1..20, got {self.replan_frames}")
         if self.max_replans < 1 or self.settle_frames < 0 or self.steps_per_frame < 1:
@@ -88,6 +114,8 @@ class LoopTrace:
     contact_valid: bool [S, R, 2].
     plans_used: int32 [S], plans executed before the stage was judged done.
     error_bits: int32, the simulator's error bits.
+    arm: `robot.ArmTrace` with robot="arm", else None.
+    camera: `perception.CameraTrace` with observe="camera", else None.
     """
 
     frames: jax.Array
@@ -95,6 +123,8 @@ class LoopTrace:
     contact_valid: jax.Array
     plans_used: jax.Array
     error_bits: jax.Array
+    arm: Any = None
+    camera: Any = None
 
 
 def _segment_controls(start, waypoints, on, steps_per_frame: int):
@@ -117,7 +147,8 @@ def _plan(planner: Planner, points, text_embedding, key):
 def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothState,
                      point_ids, stage_embeddings, stage_grippers: Sequence[int], key,
                      config: LoopConfig = LoopConfig(),
-                     stage_lower_half: Sequence[bool] | None = None):
+                     stage_lower_half: Sequence[bool] | None = None,
+                     arm_setup=None, camera=None):
     """Folds one garment through its stages in closed loop.
 
     Args:
@@ -132,10 +163,24 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
       stage_lower_half: static tuple of S flags: restrict the stage's first grasp to the
         lower half of the garment (MetaFold's rule for bottom-up folds). Default: the
         two-gripper stages.
+      arm_setup: `robot.ArmSetup` of this garment (robot="arm"; gripper g = arm g).
+      camera: `perception.Camera` (observe="camera"; point_ids then only sets N).
     Returns:
       (final ClothState, LoopTrace).
     """
     config.validate()
+    arm_mode, camera_mode = config.robot == "arm", config.observe == "camera"
+    if arm_mode:
+        from mfjax import robot
+        if arm_setup is None:
+            raise ValueError('fold_closed_loop: robot="arm" needs arm_setup (robot.make_arm_setup)')
+        q_arm = arm_setup.q_park
+        arm_stages = []
+    if camera_mode:
+        from mfjax import perception
+        if camera is None:
+            raise ValueError('fold_closed_loop: observe="camera" needs a camera (perception.d435())')
+        cam_stages = []
     k, spf = config.replan_frames, config.steps_per_frame
     horizon = 1 if config.mode == "next_step" else k
     if stage_lower_half is None:
@@ -147,9 +192,21 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
         key, k_stage = jax.random.split(key)
 
         def one_plan(carry, r):
-            st, held_idx, held_valid, done, first_traj, kk = carry
+            st, held_idx, held_valid, done, first_traj, kk, ext = carry
             kk, k_plan, k_cont = jax.random.split(kk, 3)
-            pts = st.positions[point_ids]
+            ext_out = {}
+            if camera_mode:
+                pts, count, overflow = perception.observe(
+                    camera, st.positions, model.faces, jax.random.fold_in(k_plan, 1),
+                    num_points=point_ids.shape[0], tile=config.camera_tile,
+                    face_mask=model.face_mask, table_height=model.params.table_height)
+                ext_out.update(points=pts, count=count, overflow=overflow)
+                if config.mode != "open_loop":  # (open loop indexes its first cloud)
+                    # No fixed correspondence between two observations: the held grasp
+                    # is the observed point nearest its gripper.
+                    held_idx = perception.nearest_point(pts, st.gripper_pos)
+            else:
+                pts = st.positions[point_ids]
             traj = _plan(planner, pts, emb, k_plan)  # [21, N, 3]
             if config.mode == "open_loop":
                 first_traj = jnp.where(r == 0, traj, first_traj)
@@ -176,6 +233,20 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
                 c = contact_sel.select_contacts(planner.contact_params, planner.contact_config,
                                                 pts, goal, k_cont, num_grippers, region,
                                                 config.num_samples)
+            if arm_mode:
+                # Which arm takes which contact, and the arms' start, at the stage's first
+                # plan only (r is not batched: a real branch under vmap too).
+                def assign(_):
+                    return robot.start_stage(arm_setup, pts[jnp.clip(c.vertex_index, 0)], c.valid,
+                                             jax.random.fold_in(k_cont, 1))
+
+                def keep(_):
+                    return (jnp.arange(2, dtype=jnp.int32), ext["q"], jnp.ones(2, bool),
+                            jnp.zeros(2, bool))
+
+                perm, q0, ok, skipped = jax.lax.cond(r == 0, assign, keep, None)
+                c = c.replace(vertex_index=c.vertex_index[perm], valid=c.valid[perm] & ok,
+                              direction=c.direction[perm])
             new_idx = jnp.clip(c.vertex_index, 0)
             idx = jnp.where(r == 0, new_idx, held_idx)
             valid = jnp.where(r == 0, c.valid, held_valid)
@@ -192,29 +263,70 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
             active = valid & ~now_done
             start = jnp.where((r == 0)[None, None] | ~st.gripper_on[:, None], p0, st.gripper_pos)
             way = jnp.where(active[:, None, None], way, start[:, None, :])
-            ctrl = _segment_controls(start, way, active, spf)
-            st, fr = sim.rollout(model, st, ctrl, spf)
-            return (st, idx, valid, now_done, first_traj, kk), (fr, pts[idx], valid & (r == 0) | (valid & ~now_done), ~now_done)
+            if arm_mode:
+                # The arms execute the waypoints; the grippers go where the fingertips are.
+                st, fr, q1, qf, gp, gon, stats = robot.execute_segment(
+                    arm_setup, model, st, q0, way, active, spf, splits=config.arm_splits)
+                ext = {"q": q1}
+                ext_out.update(q=qf, gripper_pos=gp, gripper_on=gon, stats=stats, perm=perm,
+                               ok=ok, skipped=skipped)
+            else:
+                ctrl = _segment_controls(start, way, active, spf)
+                st, fr = sim.rollout(model, st, ctrl, spf)
+            return (st, idx, valid, now_done, first_traj, kk, ext), (fr, pts[idx], valid & (r == 0) | (valid & ~now_done), ~now_done, ext_out)
 
         init = (state, jnp.zeros(2, jnp.int32), jnp.zeros(2, bool), jnp.asarray(False),
                 jnp.zeros((planner.cvae_config.num_frames, point_ids.shape[0], 3), jnp.float32),
-                k_stage)
-        (state, _, _, _, _, _), (fr, cpos, cval, active) = jax.lax.scan(
+                k_stage, {"q": q_arm} if arm_mode else {})
+        (state, _, _, _, _, _, ext), (fr, cpos, cval, active, ext_out) = jax.lax.scan(
             one_plan, init, jnp.arange(config.max_replans))
-        # Release and settle.
-        off = sim.Control(
-            gripper_pos=jnp.broadcast_to(state.gripper_pos, (config.settle_frames * spf, 2, 3)),
-            gripper_on=jnp.zeros((config.settle_frames * spf, 2), bool))
-        if config.settle_frames:
-            state, settle = sim.rollout(model, state, off, spf)
-            fr = jnp.concatenate([fr.reshape((-1,) + fr.shape[2:]), settle], axis=0)
+        if camera_mode:
+            cam_stages.append(ext_out)
+        if arm_mode:
+            # Release; the fingertips rise while the cloth settles.
+            flat = lambda a: a.reshape((-1,) + a.shape[2:])
+            q_arm = ext["q"]
+            rec = [flat(ext_out["q"]), flat(ext_out["gripper_pos"]), flat(ext_out["gripper_on"])]
+            fr = flat(fr)
+            if config.settle_frames:
+                state, settle, q_arm, *rec_settle = robot.retreat(
+                    arm_setup, model, state, q_arm, config.settle_frames, spf,
+                    splits=config.arm_splits)
+                fr = jnp.concatenate([fr, settle], axis=0)
+                rec = [jnp.concatenate([a, b], axis=0) for a, b in zip(rec, rec_settle)]
+            stats = ext_out["stats"]
+            arm_stages.append(dict(
+                q=rec[0], gripper_pos=rec[1], gripper_on=rec[2], perm=ext_out["perm"][0],
+                grasp_ok=ext_out["ok"][0], grasp_skipped=ext_out["skipped"][0],
+                unreachable=jnp.sum(stats.unreachable), colliding=jnp.sum(stats.colliding),
+                speed_limited=jnp.sum(stats.speed_limited), max_error=jnp.max(stats.max_error)))
         else:
-            fr = fr.reshape((-1,) + fr.shape[2:])
+            # Release and settle.
+            off = sim.Control(
+                gripper_pos=jnp.broadcast_to(state.gripper_pos, (config.settle_frames * spf, 2, 3)),
+                gripper_on=jnp.zeros((config.settle_frames * spf, 2), bool))
+            if config.settle_frames:
+                state, settle = sim.rollout(model, state, off, spf)
+                fr = jnp.concatenate([fr.reshape((-1,) + fr.shape[2:]), settle], axis=0)
+            else:
+                fr = fr.reshape((-1,) + fr.shape[2:])
         frames_all.append(fr)
         contacts_all.append(cpos)
         valid_all.append(cval)
         used_all.append(jnp.sum(active.astype(jnp.int32)))
+    arm_trace = cam_trace = None
+    if arm_mode:
+        per_frame = ("q", "gripper_pos", "gripper_on")
+        arm_trace = robot.ArmTrace(**{
+            name: (jnp.concatenate if name in per_frame else jnp.stack)(
+                [a[name] for a in arm_stages], axis=0) for name in arm_stages[0]})
+    if camera_mode:
+        cam_trace = perception.CameraTrace(
+            points=jnp.stack([c["points"] for c in cam_stages]),
+            count=jnp.stack([c["count"] for c in cam_stages]),
+            overflow=jnp.any(jnp.stack([c["overflow"] for c in cam_stages])))
     trace = LoopTrace(frames=jnp.concatenate(frames_all, axis=0),
                       contacts=jnp.stack(contacts_all), contact_valid=jnp.stack(valid_all),
-                      plans_used=jnp.stack(used_all), error_bits=state.error_bits)
+                      plans_used=jnp.stack(used_all), error_bits=state.error_bits,
+                      arm=arm_trace, camera=cam_trace)
     return state, trace

@@ -96,12 +96,64 @@ def _loop_fn(stage_grippers: tuple[int, ...], lower_half: tuple[bool, ...], conf
     return jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0, None, 0)))
 
 
+@functools.lru_cache(maxsize=None)
+def default_arm():
+    """The xArm6 model (`mfjax.robot.load_arm`), loaded once."""
+    from mfjax import robot
+    return robot.load_arm()
+
+
+@functools.lru_cache(maxsize=None)
+def _hardware_loop_fn(stage_grippers: tuple[int, ...], lower_half: tuple[bool, ...],
+                      config: LoopConfig):
+    """`_loop_fn` with the arms (mounts, q_park batched) and/or the camera (shared)."""
+    def one(planner, model, state, point_ids, emb, key, mounts, q_park, camera):
+        setup = None
+        if config.robot == "arm":
+            from mfjax import robot
+            setup = robot.ArmSetup(arm=default_arm(), mounts=mounts, q_park=q_park)
+        return fold_closed_loop(planner, model, state, point_ids, emb, stage_grippers, key,
+                                config, lower_half, arm_setup=setup, camera=camera)
+    return jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0, None, 0, 0, 0, None)))
+
+
+def hardware_inputs(garments: Sequence, config: LoopConfig, mounts=None):
+    """(config, mounts, q_park, camera) for `config.robot` / `config.observe`: the arms
+    beside each garment (`robot.make_arm_setup`; or the given `mounts`, robot.Mount with
+    pos [B, 2, 3], yaw [B, 2]), the top-down D435 with a raster tile
+    that covers every triangle of the flat garments 1.5 times (lifted cloth is nearer the
+    camera; an overflow is reported in `trace.camera.overflow`)."""
+    q_park = camera = None
+    if config.robot == "arm":
+        from mfjax import robot
+        setup = robot.make_arm_setup([float(np.abs(np.asarray(g.vertices)[:, 0]).max())
+                                      for g in garments], arm=default_arm())
+        if mounts is not None:
+            mounts = jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), mounts)
+            if mounts.pos.shape != (len(garments), 2, 3) or mounts.yaw.shape != (len(garments), 2):
+                raise ValueError(f"mounts: pos must be [{len(garments)}, 2, 3] and yaw "
+                                 f"[{len(garments)}, 2], got {mounts.pos.shape}, {mounts.yaw.shape}")
+        mounts, q_park = (setup.mounts if mounts is None else mounts), setup.q_park
+    else:
+        mounts = None
+    if config.observe == "camera":
+        from mfjax import perception
+        camera = perception.d435()
+        need = max(perception.tile_for(camera, g.vertices, g.faces) for g in garments)
+        config = config.replace(camera_tile=max(config.camera_tile, int(1.5 * need) + 2))
+    return config, mounts, q_park, camera
+
+
 def run_closed_loop(planner: Planner, garments: Sequence, stages: StagePlan, seed: int = 0,
-                    config: LoopConfig = LoopConfig(), sim_params: sim.SimParams | None = None):
-    """Folds a batch of garments of one category in closed loop.
+                    config: LoopConfig = LoopConfig(), sim_params: sim.SimParams | None = None,
+                    mounts=None):
+    """Folds a batch of garments of one category in closed loop (`mounts`: where the arms
+    stand with config.robot="arm", default beside each garment; see `hardware_inputs`).
 
     Returns dict with `final` float32 [B, V_cap, 3], `counts` [B], `frames`
-    [B, T, V_cap, 3], `trace` (LoopTrace, batched), `error_bits` [B].
+    [B, T, V_cap, 3], `trace` (LoopTrace, batched; `.arm` / `.camera` with
+    config.robot="arm" / observe="camera"), `error_bits` [B]; with the arms also `mounts`
+    (robot.Mount, [B, 2] bases).
     """
     model, _ = sim.build_batch(list(garments), sim_params or sim.SimParams())
     # Push apart pairs closer than the collision distance first, so the layers do not pop.
@@ -110,11 +162,20 @@ def run_closed_loop(planner: Planner, garments: Sequence, stages: StagePlan, see
     ids = np.stack([observation_ids(g.num_vertices, n, seed + i) for i, g in enumerate(garments)])
     # Garment i's key depends on (seed, i) only, so a garment folds the same alone or in a batch.
     keys = jnp.stack([jax.random.fold_in(jax.random.PRNGKey(seed), i) for i in range(len(garments))])
-    fn = _loop_fn(tuple(stages.grippers), stages.lower_half, config)
-    final, trace = fn(planner, model, state, jnp.asarray(ids), jnp.asarray(stages.embeddings), keys)
+    extra = {}
+    if config.robot == "floating" and config.observe == "vertices":
+        fn = _loop_fn(tuple(stages.grippers), stages.lower_half, config)
+        final, trace = fn(planner, model, state, jnp.asarray(ids), jnp.asarray(stages.embeddings), keys)
+    else:
+        config, mounts, q_park, camera = hardware_inputs(garments, config, mounts)
+        fn = _hardware_loop_fn(tuple(stages.grippers), stages.lower_half, config)
+        final, trace = fn(planner, model, state, jnp.asarray(ids), jnp.asarray(stages.embeddings),
+                          keys, mounts, q_park, camera)
+        if mounts is not None:
+            extra["mounts"] = jax.tree.map(np.asarray, mounts)
     return {"final": np.asarray(final.positions), "counts": np.array([g.num_vertices for g in garments]),
             "frames": np.asarray(trace.frames), "trace": jax.tree.map(np.asarray, trace),
-            "error_bits": np.asarray(final.error_bits)}
+            "error_bits": np.asarray(final.error_bits), **extra}
 
 
 def run_oracle(garments: Sequence, task_ids: Sequence[str], sim_params: sim.SimParams | None = None):

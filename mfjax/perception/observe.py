@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+from flax import struct
 
 from mfjax.perception.camera import Camera, backproject
 from mfjax.perception.raster import add_depth_noise, render_depth
@@ -46,3 +47,24 @@ def observe(cam: Camera, vertices: jax.Array, faces: jax.Array, key: jax.Array, 
     pts = backproject(cam, depth)
     points, count = sample_masked_points(k_pick, pts, mask, num_points)
     return points, count, overflow
+
+
+@struct.dataclass
+class CameraTrace:
+    """What the closed loop's camera saw (`LoopConfig(observe="camera")`), one garment.
+
+    points: float32 [S, R, N, 3], the observed cloud of every plan (table frame).
+    count: int32 [S, R], garment pixels seen.
+    overflow: bool [], a triangle exceeded the raster tile in some observation.
+    """
+
+    points: jax.Array
+    count: jax.Array
+    overflow: jax.Array
+
+
+def nearest_point(points: jax.Array, queries: jax.Array) -> jax.Array:
+    """int32 [Q]: index of the point [N, 3] nearest to each query [Q, 3] (the observed
+    point that stands for a held grasp: camera clouds have no fixed correspondence)."""
+    d2 = jnp.sum((points[None, :, :] - queries[:, None, :]) ** 2, axis=-1)
+    return jnp.argmin(d2, axis=1).astype(jnp.int32)

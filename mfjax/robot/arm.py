@@ -33,6 +33,13 @@ JOINT_SPEED_LIMIT = float(np.pi)
 # A tool-down configuration above the table in front of the base (radians); the IK's
 # default start. Fingertip at about (0.35, 0, 0.15) in the base frame.
 HOME_Q = (0.0, -0.2, -1.0, 0.0, 1.2, 0.0)
+# Out of the cloth's way: folded up over the base, tool down, fingertip at (0.15, 0, 0.5)
+# in the base frame; every link at least 0.2 m above the table and within 0.2 m of the
+# base axis towards the table (the closed loop parks an arm without a grasp here).
+PARK_Q = (0.0, -0.7744, -1.4127, 0.0, 2.1871, 0.0)
+# Clearance between the garment's widest point and an arm's base axis (the base link is
+# a 0.06 m capsule): `garment_mounts`.
+BASE_CLEARANCE = 0.12
 
 
 @struct.dataclass
@@ -127,6 +134,18 @@ def default_mounts(x: float = 0.6, y: float = 0.0) -> Mount:
     """
     pos = jnp.asarray([[-x, y, 0.0], [x, y, 0.0]], jnp.float32)
     return Mount(pos=pos, yaw=jnp.asarray([0.0, np.pi], jnp.float32))
+
+
+def garment_mounts(half_width, x: float = 0.6, clearance: float = BASE_CLEARANCE) -> Mount:
+    """`default_mounts`, moved out along x for a wide garment: each base stands at
+    max(x, half_width + clearance) (a long-sleeve shirt spreads to |x| ~ 0.75 m, over
+    where a base at 0.6 m would stand). half_width: float [] or [B] (a batch: pos
+    [B, 2, 3], yaw [B, 2]); host or traced."""
+    xx = jnp.maximum(x, jnp.asarray(half_width, jnp.float32) + clearance)
+    z = jnp.zeros_like(xx)
+    pos = jnp.stack([jnp.stack([-xx, z, z], -1), jnp.stack([xx, z, z], -1)], -2)
+    yaw = jnp.stack([z, z + np.pi], -1).astype(jnp.float32)
+    return Mount(pos=pos.astype(jnp.float32), yaw=yaw)
 
 
 def mount_at(mounts: Mount, i: int) -> Mount:

@@ -69,13 +69,18 @@ def step_with_capsules(model: sim.ClothModel, state: sim.ClothState, control: si
     on = control.gripper_on.astype(bool)
     start = jnp.where((state.gripper_on & on)[:, None], state.gripper_pos, control.gripper_pos)
     end = control.gripper_pos.astype(jnp.float32)
-    for j in range(splits):
-        a = (j + 1.0) / splits
+
+    # One traced copy of the simulator step for all splits (a scan, not an unrolled loop):
+    # the closed loop compiles this inside its own scans.
+    def one(s, a):
         c = control.replace(gripper_pos=start + (end - start) * a)
-        state = sim.step(sub, state, c, self_collision)
+        s = sim.step(sub, s, c, self_collision)
         p0 = caps_start[0] + (caps_end[0] - caps_start[0]) * a
         p1 = caps_start[1] + (caps_end[1] - caps_start[1]) * a
-        state = apply_capsules(sub, state, p0, p1, caps_end[2], margin, friction)
+        return apply_capsules(sub, s, p0, p1, caps_end[2], margin, friction), None
+
+    fractions = (jnp.arange(splits, dtype=jnp.float32) + 1.0) / splits
+    state, _ = jax.lax.scan(one, state, fractions)
     return state
 
 
@@ -100,11 +105,14 @@ def interpolate_joint_path(q_start: jax.Array, q_frames: jax.Array, steps_per_fr
 
 
 def rollout_with_arms(model, state, controls: sim.Control, arm: Arm, mounts: Mount,
-                      q_start: jax.Array, q_steps: jax.Array, record_every: int = 1, **kwargs):
+                      q_start: jax.Array, q_steps: jax.Array, record_every: int = 1,
+                      record_grippers: bool = False, **kwargs):
     """`sim.rollout` with the arms: controls with a leading [T], q_start [G, 6] and
     q_steps [T, G, 6] (the arms at the end of each step; `interpolate_joint_path`).
 
-    Returns (final state, frames float32 [T // record_every, V, 3]) like `sim.rollout`."""
+    Returns (final state, frames float32 [T // record_every, V, 3]) like `sim.rollout`;
+    with `record_grippers` (static) also (gripper_pos float32 [T // record_every, G, 3],
+    gripper_on bool [T // record_every, G]) of the simulator's state at those frames."""
     t = controls.gripper_pos.shape[0]
     if t % record_every or q_steps.shape[0] != t:
         raise ValueError(f"rollout_with_arms: {t} steps, {q_steps.shape[0]} joint steps, "
@@ -118,9 +126,13 @@ def rollout_with_arms(model, state, controls: sim.Control, arm: Arm, mounts: Mou
 
     def rec(carry, xs):
         carry, _ = jax.lax.scan(one, carry, xs)
-        return carry, carry[0].positions
+        s = carry[0]
+        return carry, ((s.positions, s.gripper_pos, s.gripper_on) if record_grippers
+                       else s.positions)
 
     xs = jax.tree.map(lambda a: a.reshape((t // record_every, record_every) + a.shape[1:]),
                       (controls, q_steps))
     (state, _), frames = jax.lax.scan(rec, (state, q_start), xs)
+    if record_grippers:
+        return state, frames[0], (frames[1], frames[2])
     return state, frames

@@ -153,7 +153,8 @@ def assign_arms(arm: Arm, mounts: Mount, contacts: jax.Array, valid: jax.Array, 
     """Which arm takes which of two contacts [2, 3] (valid bool [2]) before a stage.
 
     Tries both assignments and keeps the one that reaches more valid contacts (ties: the
-    smaller summed residual). Returns (perm int32 [2]: arm g takes contact perm[g],
+    smaller summed residual plus 0.1 x the summed distance from each base to its
+    contact: the nearer arm, the garment's side, takes a contact both reach). Returns (perm int32 [2]: arm g takes contact perm[g],
     start IKResult with a leading [2] axis (arm g at contact perm[g]), ok bool [2]:
     arm g's contact is valid, reachable and collision-free).
     """
@@ -162,8 +163,10 @@ def assign_arms(arm: Arm, mounts: Mount, contacts: jax.Array, valid: jax.Array, 
     res = jax.vmap(lambda m, kk: jax.vmap(lambda c, k1: reach_start(arm, m, c, k1, **kwargs))(
         contacts, kk))(mounts, keys)
     ok = res.reachable & ~res.collides & valid[None, :]
+    dist = jnp.linalg.norm(contacts[None, :, :2] - mounts.pos[:, None, :2], axis=-1)  # [g, c]
+    near = res.residual + 0.1 * dist
     cost = lambda a, b: (-(ok[0, a].astype(jnp.float32) + ok[1, b]) * 10.0
-                         + res.residual[0, a] * valid[a] + res.residual[1, b] * valid[b])
+                         + near[0, a] * valid[a] + near[1, b] * valid[b])
     swap = cost(1, 0) < cost(0, 1)
     perm = jnp.where(swap, jnp.array([1, 0]), jnp.array([0, 1])).astype(jnp.int32)
     start = jax.tree.map(lambda a: jnp.stack([a[0, perm[0]], a[1, perm[1]]]), res)

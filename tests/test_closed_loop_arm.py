@@ -1,0 +1,206 @@
+"""The closed loop with the xArm6 arms (`robot="arm"`) and the camera (`observe="camera"`),
+small random-weight models: the grippers sit at the arms' fingertips (forward kinematics
+here), joint and speed limits hold, the cloth stays out of the link capsules (NumPy
+segment distances), unreachable grasps and waypoints are flagged and not executed, the
+batch does not mix garments, and the camera's points lie on the garment's visible side."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mfjax import robot, sim
+from mfjax.control import episode
+from mfjax.control.closed_loop import LoopConfig, Planner
+from mfjax.garments import sample_garments
+from mfjax.models import contact_cvae as cc
+from mfjax.models import trajectory_cvae as tc
+from mfjax.models.pointnet2 import SALevel
+
+N = 128
+CVAE = tc.CVAEConfig(num_points=N, text_dim=8, lang_dim=16, latent_dim=8, d_model=32,
+                     num_heads=2, enc_layers=1, dec_layers=1, num_tokens=32,
+                     sa_levels=(SALevel(32, 0.3, 8, (16, 32)), SALevel(8, 0.6, 8, (32, 32))),
+                     global_mlp=(32, 64), fp_mlps=((64, 32), (32, 32), (32, 32)), head_mlp=(32,))
+CONTACT = cc.tiny_config(N)
+# "no_contact" picks among the most-moving points: valid grasps without a trained model.
+# One compiled loop for every test: the arms, observing through the camera.
+ARM = LoopConfig(replan_frames=3, max_replans=2, settle_frames=2, steps_per_frame=2,
+                 num_samples=16, mode="no_contact", robot="arm", observe="camera")
+FRAME_DT = ARM.steps_per_frame / 60.0
+
+
+@pytest.fixture(scope="module")
+def planner():
+    cvae = tc.init_params(CVAE, jax.random.PRNGKey(0))
+    # The output layer starts at zero (no motion, so no grasp). Its bias alone makes every
+    # point follow one smooth bottom-up-like path (normalised units: +0.5 in y, lifted
+    # 0.25 on the way), so the grippers have something to execute.
+    f = np.arange(1, CVAE.num_frames, dtype=np.float32)[:, None] / (CVAE.num_frames - 1)
+    path = np.concatenate([0 * f, 0.5 * f, 0.25 * np.sin(np.pi * f)], axis=1)
+    cvae["params"]["head_out"]["bias"] = jnp.asarray(path.reshape(-1))
+    return Planner(cvae, cc.init_params(CONTACT, jax.random.PRNGKey(1), N), CVAE, CONTACT)
+
+
+@pytest.fixture(scope="module")
+def garments():
+    return sample_garments(2, "short-sleeve", 2, resolution=300)
+
+
+@pytest.fixture(scope="module")
+def stages():
+    rng = np.random.default_rng(0)
+    return episode.StagePlan(["short-sleeve/bottom-up"],
+                             rng.normal(size=(1, 8)).astype(np.float32), (2,), [1.0])
+
+
+@pytest.fixture(scope="module")
+def arm_run(planner, garments, stages):
+    return episode.run_closed_loop(planner, garments, stages, seed=0, config=ARM)
+
+
+def _tips(arm, mounts_b, q):
+    """Fingertips [T, 2, 3] of q [T, 2, 6] for one garment's mounts (pos [2, 3])."""
+    m = robot.Mount(pos=jnp.asarray(mounts_b.pos), yaw=jnp.asarray(mounts_b.yaw))
+    return np.asarray(jax.vmap(lambda qq: jax.vmap(lambda mm, q1: robot.fingertip(arm, mm, q1))(
+        m, qq))(jnp.asarray(q)))
+
+
+def test_arm_run_grasps_and_is_finite(arm_run, garments):
+    tr = arm_run["trace"]
+    per_stage = ARM.max_replans * ARM.replan_frames + ARM.settle_frames
+    assert arm_run["frames"].shape[:2] == (len(garments), per_stage)
+    assert tr.arm.q.shape == (len(garments), per_stage, 2, 6)
+    for b, g in enumerate(garments):
+        assert np.all(np.isfinite(arm_run["frames"][b, :, : g.num_vertices]))
+        assert not int(arm_run["error_bits"][b]) & sim.NONFINITE
+    # The default mounts reach a T-shirt's hem: both arms grasp, and the cloth moves.
+    assert tr.arm.grasp_ok.all() and tr.arm.gripper_on.any(axis=1).all()
+    assert not tr.arm.grasp_skipped.any()
+    # Left contact to the left arm (arm 0 stands at -x).
+    c = tr.contacts[:, 0, 0]
+    assert np.all(c[:, 0, 0] <= c[:, 1, 0])
+
+
+def test_grippers_are_at_the_fingertips(arm_run, garments):
+    arm = episode.default_arm()
+    tr = arm_run["trace"].arm
+    for b in range(len(garments)):
+        mounts = jax.tree.map(lambda a: a[b], arm_run["mounts"])
+        tips = _tips(arm, mounts, tr.q[b])
+        on = tr.gripper_on[b]
+        gap = np.linalg.norm(tips - tr.gripper_pos[b], axis=-1)
+        assert on.any()
+        assert gap[on].max() < 1e-4, gap[on].max()
+        # The first frame's gripper is within one frame's reach of the chosen contact.
+        contact = arm_run["trace"].contacts[b, 0, 0]
+        first = np.argmax(on, axis=0)
+        for g in range(2):
+            assert np.linalg.norm(tr.gripper_pos[b, first[g], g] - contact[g]) < 0.1
+
+
+def test_joint_and_speed_limits(arm_run):
+    arm = episode.default_arm()
+    q = arm_run["trace"].arm.q
+    assert (q >= np.asarray(arm.q_lower) - 1e-5).all() and (q <= np.asarray(arm.q_upper) + 1e-5).all()
+    step = np.abs(np.diff(q, axis=1))
+    assert step.max() <= np.pi * FRAME_DT * (1 + 1e-4) + 1e-6, step.max()
+
+
+def test_cloth_stays_out_of_the_links(arm_run, garments):
+    arm = episode.default_arm()
+    tr = arm_run["trace"].arm
+    for b, g in enumerate(garments):
+        mounts = jax.tree.map(lambda a: a[b], arm_run["mounts"])
+        m = robot.Mount(pos=jnp.asarray(mounts.pos), yaw=jnp.asarray(mounts.yaw))
+        p0, p1, r = (np.asarray(a) for a in robot.arm_capsules(arm, m, jnp.asarray(tr.q[b, -1])))
+        x = arm_run["final"][b, : g.num_vertices]
+        ab = p1 - p0
+        t = np.clip(np.einsum("vld,ld->vl", x[:, None] - p0[None], ab) / np.sum(ab * ab, -1), 0, 1)
+        d = np.linalg.norm(x[:, None] - (p0[None] + t[..., None] * ab[None]), axis=-1)
+        assert (d - r[None]).min() > 0.004 - 1e-3, (d - r[None]).min()
+
+
+def test_batch_does_not_mix_garments(planner, garments, stages, arm_run):
+    # The same compiled batch with the garments swapped (keys and mounts follow them).
+    model, _ = sim.build_batch(list(garments[::-1]), sim.SimParams())
+    from mfjax.folding.program import SEPARATE_ITERATIONS
+    state = jax.jit(jax.vmap(lambda m: sim.init(m, separate_iterations=SEPARATE_ITERATIONS)))(model)
+    ids = np.stack([episode.observation_ids(g.num_vertices, N, i) for i, g in enumerate(garments)])[::-1]
+    keys = jnp.stack([jax.random.fold_in(jax.random.PRNGKey(0), i) for i in range(2)])[::-1]
+    config, mounts, q_park, camera = episode.hardware_inputs(garments[::-1], ARM)
+    fn = episode._hardware_loop_fn((2,), (True,), config)
+    final, trace = fn(planner, model, state, jnp.asarray(ids), jnp.asarray(stages.embeddings),
+                      keys, mounts, q_park, camera)
+    for b, g in enumerate(garments):
+        v = g.num_vertices
+        np.testing.assert_allclose(np.asarray(final.positions)[1 - b, :v], arm_run["final"][b, :v],
+                                   atol=2e-4)
+        np.testing.assert_allclose(np.asarray(trace.arm.q)[1 - b], arm_run["trace"].arm.q[b], atol=1e-4)
+
+
+def test_unreachable_grasp_is_skipped(planner, garments, stages, arm_run):
+    # Arm 1 stands 2 m away: its contact is flagged and never grasped; arm 0 still folds.
+    mounts = robot.garment_mounts(np.array([0.4, 0.4], np.float32))
+    mounts = mounts.replace(pos=mounts.pos.at[:, 1, 0].set(2.0))
+    out = episode.run_closed_loop(planner, garments, stages, seed=0, config=ARM, mounts=mounts)
+    tr = out["trace"].arm
+    assert not tr.grasp_ok[:, 0, 1].any()
+    assert tr.grasp_skipped[:, 0, 1].all()  # both contacts were valid (arm_run grasps both)
+    assert not tr.gripper_on[..., 1].any()
+    assert tr.grasp_ok[:, 0, 0].all() and tr.gripper_on[..., 0].any(axis=1).all()
+    assert not out["trace"].contact_valid[:, 0, 0, 1].any()
+
+
+def test_unreachable_waypoint_is_flagged_not_teleported(planner, garments, stages, arm_run):
+    # Arm 0 stands 0.85 m behind its contact (-y), at the edge of its reach; the fold
+    # takes the cloth away from it and up: the waypoints it cannot reach are counted, and
+    # the gripper (with its cloth) stays where the arm's fingertip is.
+    arm = episode.default_arm()
+    c0 = arm_run["trace"].contacts[:, 0, 0, 0]  # [B, 3]
+    mounts = robot.garment_mounts(np.array([0.4, 0.4], np.float32))
+    base = np.stack([c0[:, 0], c0[:, 1] - 0.85, 0 * c0[:, 0]], -1)
+    mounts = mounts.replace(pos=mounts.pos.at[:, 0].set(base))
+    out = episode.run_closed_loop(planner, garments, stages, seed=0, config=ARM, mounts=mounts)
+    tr = out["trace"].arm
+    assert tr.grasp_ok[:, 0, 0].all()
+    # (Lifting the cloth towards the shoulder's height lengthens the reach: not every
+    # garment's path leaves it.)
+    assert tr.unreachable[:, 0].sum() > 0
+    assert (tr.max_error[tr.unreachable > 0] > 2e-3).all()
+    for b in range(len(garments)):
+        m = jax.tree.map(lambda a: a[b], out["mounts"])
+        tips = _tips(arm, m, tr.q[b])
+        on = tr.gripper_on[b, :, 0]
+        np.testing.assert_allclose(tr.gripper_pos[b, on, 0], tips[on, 0], atol=1e-4)
+        reach = np.linalg.norm(tips[on, 0, :2] - base[b, :2], axis=-1)
+        assert reach.max() < 0.87
+        # The plan wanted the held point farther than the arm got it.
+        wanted = out["trace"].contacts[b, 0, -1, 0]
+        assert np.linalg.norm(wanted[:2] - base[b, :2]) > reach.max() - 1e-3
+
+
+def test_camera_loop_sees_the_top_surface(arm_run, garments):
+    cam = arm_run["trace"].camera
+    assert cam.points.shape == (len(garments), 1, ARM.max_replans, N, 3)
+    assert not cam.overflow.any() and (cam.count > 1000).all()
+    from mfjax.folding.program import SEPARATE_ITERATIONS
+    for b, g in enumerate(garments):
+        # The first observation: the initial (layer-separated) flat garment from above.
+        model = sim.build_model(np.asarray(g.vertices), np.asarray(g.faces), sim.SimParams())
+        x0 = np.asarray(sim.init(model, separate_iterations=SEPARATE_ITERATIONS).positions)
+        layer = np.asarray(g.layer)
+        z_front, z_back = x0[layer == 1, 2].mean(), x0[layer == 0, 2].mean()
+        assert z_front > z_back + 0.005
+        pts = cam.points[b, 0, 0]
+        lo, hi = x0[:, :2].min(0) - 0.01, x0[:, :2].max(0) + 0.01
+        assert ((pts[:, :2] >= lo) & (pts[:, :2] <= hi)).all()
+        assert abs(np.median(pts[:, 2]) - z_front) < 0.003  # the front layer (noise ~2 mm)
+        assert np.mean(pts[:, 2] > 0.5 * (z_front + z_back)) > 0.9
+        # Contacts are observed camera points (no vertex ids), in every plan.
+        c = arm_run["trace"].contacts[b, 0]
+        val = arm_run["trace"].contact_valid[b, 0]
+        assert val[0].all()
+        for r in range(ARM.max_replans):
+            for gi in np.nonzero(val[r])[0]:
+                assert np.min(np.linalg.norm(cam.points[b, 0, r] - c[r, gi], axis=-1)) < 1e-6
