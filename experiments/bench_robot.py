@@ -8,6 +8,11 @@ One closed-loop step (segment) = `--frames` frames (default 10) for B garments x
   servo           MJX stepping of both arms through the segment (8 steps of 2 ms a frame)
   capsule_push    push 2000 cloth vertices out of the 2 x 7 link capsules, per frame
   observe         render 640x480 depth + noise + 2048-point partial cloud (1200-vertex mesh)
+  segment_floating  one closed-loop segment in the simulator, floating grippers (a
+                  `--resolution` T-shirt, 6 steps a frame, self-collision on)
+  segment_arm     the same segment executed by the arms (robot.execute_segment: IK path,
+                  fingertip grippers, capsule push-out 3x a step); its line also gives
+                  the arm's overhead over segment_floating
 Prints one JSON line per (bench, batch) with "device".
 """
 
@@ -26,6 +31,7 @@ def main(argv=None) -> int:
     p.add_argument("--frames", type=int, default=10)
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--only", default="", help="comma-separated subset of benches")
+    p.add_argument("--resolution", type=int, default=1200, help="T-shirt vertices (segment benches)")
     p.add_argument("--out", help="also append the JSON lines to this file")
     args = p.parse_args(argv)
 
@@ -44,9 +50,9 @@ def main(argv=None) -> int:
     only = set(filter(None, args.only.split(",")))
     out = open(args.out, "a") if args.out else None
 
-    def timed(name, fn, inputs, b, per):
+    def timed(name, fn, inputs, b, per, extra=None):
         if only and name not in only:
-            return
+            return None
         t0 = time.perf_counter()
         compiled = jax.jit(fn).lower(*inputs).compile()
         t_compile = time.perf_counter() - t0
@@ -59,12 +65,13 @@ def main(argv=None) -> int:
         t = float(np.median(times))
         rec = {"bench": name, "device": device, "batch": b, "frames": k, "compile_s": round(t_compile, 2),
                "run_s": round(t, 5), "per_garment_ms": round(1e3 * t / b, 4),
-               "per_garment_frame_ms": round(1e3 * t / b / per, 4)}
+               "per_garment_frame_ms": round(1e3 * t / b / per, 4), **(extra(t) if extra else {})}
         line = json.dumps(rec)
         print(line, flush=True)
         if out:
             out.write(line + "\n")
             out.flush()
+        return t
 
     rng = np.random.default_rng(0)
     g = sample = None
@@ -125,6 +132,44 @@ def main(argv=None) -> int:
                 return jax.vmap(lambda v1, k1: perception.observe(cam, v1, f, k1, tile=tile)[0])(v, kk)
 
             timed("observe", observe, (v, keys), b, 1)
+
+        if not only or only & {"segment_floating", "segment_arm"}:
+            from mfjax import sim
+            from mfjax.control.closed_loop import _segment_controls
+            from mfjax.garments import sample_garments
+            spf = 6
+            gs = sample_garments(1, "short-sleeve", b, resolution=args.resolution)
+            model, _ = sim.build_batch(gs)
+            state = jax.jit(jax.vmap(lambda m: sim.init(m)))(model)
+            setup = robot.make_arm_setup([float(np.abs(g.vertices[:, 0]).max()) for g in gs], arm=arm)
+            y0 = np.array([g.vertices[:, 1].min() + 0.02 for g in gs], np.float32)
+            grip = np.stack([np.stack([-0.15 + 0 * y0, y0, 0.006 + 0 * y0], -1),
+                             np.stack([0.15 + 0 * y0, y0, 0.006 + 0 * y0], -1)], 1)  # [B, 2, 3]
+            tt = np.linspace(0, 1, k + 1)[1:, None]
+            seg = (grip[:, :, None] + tt * np.array([0.0, 0.15, 0.0])
+                   + np.sin(np.pi * tt) * np.array([0.0, 0.0, 0.08])).astype(np.float32)
+            on = jnp.ones(2, bool)
+            grip, seg = jnp.asarray(grip), jnp.asarray(seg)
+
+            def seg_floating(model, state, grip, seg):
+                return jax.vmap(lambda m, s, g0, w: sim.rollout(
+                    m, s, _segment_controls(g0, w, on, spf), spf)[0].positions)(model, state, grip, seg)
+
+            t_float = timed("segment_floating", seg_floating, (model, state, grip, seg), b, k)
+            q0 = jax.jit(jax.vmap(lambda mo, qp, c: robot.start_stage(
+                robot.ArmSetup(arm=arm, mounts=mo, q_park=qp), c, on, jax.random.PRNGKey(0))[1]))(
+                setup.mounts, setup.q_park, grip)
+
+            def seg_arm(model, state, mounts, q_park, q0, seg):
+                def one(m, s, mo, qp, q, w):
+                    su = robot.ArmSetup(arm=arm, mounts=mo, q_park=qp)
+                    return robot.execute_segment(su, m, s, q, w, on, spf)[0].positions
+                return jax.vmap(one)(model, state, mounts, q_park, q0, seg)
+
+            timed("segment_arm", seg_arm, (model, state, setup.mounts, setup.q_park, q0, seg), b, k,
+                  extra=(lambda t: {"overhead_vs_floating": round(t / t_float, 3),
+                                    "vertices": int(max(g.num_vertices for g in gs))})
+                  if t_float else None)
     if out:
         out.close()
     return 0

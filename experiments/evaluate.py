@@ -4,7 +4,12 @@ garments), Table II (seen vs unseen instruction phrasings), Table III (ablations
   python -m experiments.evaluate --out DIR [--quick] [--data DATASET] [--garments N]
       [--meshes DIR_OF_OBJS] [--cvae STEM] [--contact STEM]
 
-Writes DIR/tables.md, DIR/table1.csv, DIR/table2.csv, DIR/table3.csv, DIR/episodes.jsonl
+Table IV (not in --quick unless --arm): the held-out garments of Table I folded by two
+xArm6 arms (`robot="arm"`) beside the floating grippers: both success rates, their
+agreement per garment (issue 10: >= 80 %), unreachable waypoints and skipped grasps.
+`--arm-only` runs Table I's held-out rows and Table IV only.
+
+Writes DIR/tables.md, DIR/table1.csv, DIR/table2.csv, DIR/table3.csv, DIR/table4.csv, DIR/episodes.jsonl
 (one line per folded garment) and DIR/final_states.png (contact sheet). Success
 thresholds (mfjax.metrics.SUCCESS_THRESHOLDS) are printed beside every success rate.
 """
@@ -47,6 +52,10 @@ def parse_args(argv=None):
     p.add_argument("--seed", type=int, default=1234)
     p.add_argument("--resolution", type=int, default=2000)
     p.add_argument("--no-ablations", action="store_true")
+    p.add_argument("--arm", action="store_true", help="Table IV (arms vs floating) also in --quick")
+    p.add_argument("--no-arm", action="store_true", help="skip Table IV")
+    p.add_argument("--arm-only", action="store_true",
+                   help="only Table I's held-out rows and Table IV (arm vs floating agreement)")
     p.add_argument("--embeddings", help=".npz of precomputed text embeddings (machines without "
                    "the MiniLM weights); Table II then needs the real encoder and is skipped "
                    "when it is missing")
@@ -148,6 +157,12 @@ def main(argv=None) -> int:
                 r = episode.score(category, g, out["final"][b], ref)
                 r.update(garment=g.name, category=category, table=tag, instruction=instruction,
                          task_ids=stages.task_ids, seconds=round(time.time() - t_run, 2))
+                arm = out["trace"].arm
+                if arm is not None:
+                    r.update(arm_unreachable=int(arm.unreachable[b].sum()),
+                             arm_colliding=int(arm.colliding[b].sum()),
+                             arm_grasps_skipped=int(arm.grasp_skipped[b].sum()),
+                             arm_max_error=float(arm.max_error[b].max()))
                 episodes.write(json.dumps(r) + "\n")
                 rows.append(r)
                 if tag == "I-held-out" and b == 0:
@@ -157,7 +172,10 @@ def main(argv=None) -> int:
 
     default_text = {c: ", then ".join(
         sample_instruction(t, 0, "seen") for t in stages_for(c)) for c in CATS}
-    table1, table2, table3 = [], [], []
+    table1, table2, table3, table4 = [], [], [], []
+    with_arm = (args.arm or args.arm_only or not args.quick) and not args.no_arm
+    if args.arm_only:
+        ablations = {}
     for c in tqdm(cats, desc="categories"):
         held = held_out_garments(args, c, n)
         oracle = episode.run_oracle(held, stages_for(c))
@@ -170,6 +188,20 @@ def main(argv=None) -> int:
         by_garment = {r["garment"]: r for r in rows}
         table1.append({"category": c, "set": "held-out garments", **summarize(rows),
                        "iou_with_oracle": rate([r["iou"] for r in rows])})
+        if with_arm:
+            arm_rows = run(held, c, plan, {**ABLATIONS["Ours (re-plan every 10 frames)"],
+                                           "robot": "arm"}, "IV-arm", oracle_finals, default_text[c])
+            agree = [a["success"] == by_garment[a["garment"]]["success"] for a in arm_rows]
+            table4.append({"category": c, "n": len(arm_rows),
+                           "success_floating": rate([r["success"] for r in rows]),
+                           "success_arm": rate([a["success"] for a in arm_rows]),
+                           "agreement": rate(agree),
+                           "rectangularity_arm": rate([a["rectangularity"] for a in arm_rows]),
+                           "area_ratio_arm": rate([a["area_ratio"] for a in arm_rows]),
+                           "unreachable_waypoints": rate([a["arm_unreachable"] for a in arm_rows]),
+                           "grasps_skipped": rate([a["arm_grasps_skipped"] for a in arm_rows])})
+        if args.arm_only:
+            continue
         zs = zero_shot_garments(args, c, n)
         if zs:
             rows = run(zs, c, plan, ABLATIONS["Ours (re-plan every 10 frames)"], "I-zero-shot")
@@ -225,6 +257,7 @@ def main(argv=None) -> int:
     write_csv("table1.csv", table1)
     write_csv("table2.csv", table2)
     write_csv("table3.csv", table3)
+    write_csv("table4.csv", table4)
     th = metrics.SUCCESS_THRESHOLDS
 
     def md(rows, cols):
@@ -255,6 +288,14 @@ def main(argv=None) -> int:
     if table3:
         text += "\n## Table III: ablations\n\n" + md(
             table3, ["category", "method", "n", "rectangularity", "area_ratio", "success"])
+    if table4:
+        text += ("\n## Table IV: two xArm6 arms vs floating grippers (same garments)\n\n"
+                 "agreement: the fraction of garments whose success is the same with the arms as "
+                 "with the floating grippers; unreachable waypoints and skipped grasps are per "
+                 "garment (means); success thresholds as in Table I.\n\n" + md(
+                     table4, ["category", "n", "success_floating", "success_arm", "agreement",
+                              "rectangularity_arm", "area_ratio_arm", "unreachable_waypoints",
+                              "grasps_skipped"]))
     with open(os.path.join(args.out, "tables.md"), "w") as f:
         f.write(text)
     if finals:

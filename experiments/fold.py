@@ -31,8 +31,29 @@ def parse_args(argv=None):
     p.add_argument("--contact", help="contact model checkpoint stem (default: shipped)")
     p.add_argument("--mode", default="full", choices=("full", "next_step", "no_contact", "open_loop"))
     p.add_argument("--replan-frames", type=int, default=10)
+    p.add_argument("--robot", default="floating", choices=("floating", "arm"),
+                   help="floating grippers, or two xArm6 arms executing them (drawn in the GIF)")
+    p.add_argument("--observe", default="vertices", choices=("vertices", "camera"),
+                   help="fixed mesh vertex ids, or the partial cloud of a top-down D435")
     p.add_argument("--no-gif", action="store_true")
     return p.parse_args(argv)
+
+
+def arm_meshes(mounts, q):
+    """The two arms' link capsules as one mesh per frame: (vertices [T, Vo, 3], faces)
+    for joint angles q [T, 2, 6] (garment 0's mounts)."""
+    import jax
+    import numpy as np
+
+    from mfjax import robot
+    from mfjax.control import episode
+
+    arm = episode.default_arm()
+    m = robot.Mount(pos=mounts.pos[0], yaw=mounts.yaw[0])
+    p0, p1, r = jax.jit(jax.vmap(lambda qq: robot.arm_capsules(arm, m, qq)))(q)
+    meshes = [robot.capsule_mesh(np.asarray(a), np.asarray(b), np.asarray(c))
+              for a, b, c in zip(p0, p1, r)]
+    return np.stack([mv for mv, _ in meshes]), meshes[0][1]
 
 
 def fail(msg: str) -> int:
@@ -72,11 +93,13 @@ def main(argv=None) -> int:
         return fail(str(e))
     os.makedirs(args.out, exist_ok=True)
     config = LoopConfig(mode=args.mode, replan_frames=args.replan_frames,
-                        max_replans=max(1, 40 // args.replan_frames)).validate()
+                        max_replans=max(1, 40 // args.replan_frames), robot=args.robot,
+                        observe=args.observe).validate()
     with open(os.path.join(args.out, "config.json"), "w") as f:
         json.dump({**vars(args), "task_ids": stages.task_ids, "loop": {
             "mode": config.mode, "replan_frames": config.replan_frames,
-            "max_replans": config.max_replans}}, f, indent=2)
+            "max_replans": config.max_replans, "robot": config.robot,
+            "observe": config.observe}}, f, indent=2)
     print(f"{garment.name}: {garment.num_vertices} vertices; stages {stages.task_ids}", flush=True)
     t0 = time.time()
     out = episode.run_closed_loop(planner, [garment], stages, seed=args.seed, config=config)
@@ -88,6 +111,17 @@ def main(argv=None) -> int:
                   garment=garment.name, seconds_closed_loop=round(t_loop, 2),
                   plans_per_stage=out["trace"].plans_used[0].tolist(),
                   oracle={k: oracle_score[k] for k in ("rectangularity", "area_ratio", "success")})
+    tr = out["trace"]
+    if tr.arm is not None:
+        result["arm"] = {"unreachable_waypoints": tr.arm.unreachable[0].tolist(),
+                         "colliding_waypoints": tr.arm.colliding[0].tolist(),
+                         "speed_limited_waypoints": tr.arm.speed_limited[0].tolist(),
+                         "grasps_skipped": tr.arm.grasp_skipped[0].tolist(),
+                         "max_tracking_error_m": tr.arm.max_error[0].tolist(),
+                         "bases": out["mounts"].pos[0].tolist()}
+    if tr.camera is not None:
+        result["camera"] = {"raster_overflow": bool(tr.camera.overflow[0]),
+                            "garment_pixels_min": int(tr.camera.count[0].min())}
     with open(os.path.join(args.out, "metrics.json"), "w") as f:
         json.dump(result, f, indent=2)
     v = garment.num_vertices
@@ -95,7 +129,11 @@ def main(argv=None) -> int:
                           os.path.join(args.out, "final.png"), keypoints=False)
     if not args.no_gif:
         frames = out["frames"][0][:, :v]
-        render.render_mesh_gif(frames[::2], garment.faces, os.path.join(args.out, "fold.gif"))
+        overlay = None
+        if tr.arm is not None:
+            overlay = arm_meshes(out["mounts"], tr.arm.q[0][::2])
+        render.render_mesh_gif(frames[::2], garment.faces, os.path.join(args.out, "fold.gif"),
+                               overlay=overlay, size_px=400 if overlay is None else 520)
     print(json.dumps(result))
     return 0
 

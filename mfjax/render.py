@@ -29,6 +29,7 @@ from PIL import Image  # noqa: E402
 _FRONT = np.array([0.33, 0.55, 0.85])
 _BACK = np.array([0.85, 0.55, 0.35])
 _SEAM = np.array([0.35, 0.35, 0.35])
+_OVERLAY = np.array([0.62, 0.62, 0.66])
 _VIEWS = ("top", "oblique", "side")
 
 
@@ -252,11 +253,13 @@ def render_points_gif(frames, path, fps: float = 10.0, view: str = "oblique",
 
 def render_mesh_gif(vertices, faces, path, fps: float = 10.0, view: str = "oblique",
                     size_px: int = 400, max_faces: int = 4000, layer=None,
-                    titles: Sequence[str] | None = None, seed: int = 0) -> str:
+                    titles: Sequence[str] | None = None, seed: int = 0, overlay=None) -> str:
     """A GIF of a mesh rollout: vertices [T, V, 3], faces [F, 3] (fixed axes).
 
     Meshes with more than `max_faces` faces draw a random subset of them. `layer` (int8
-    [V], optional) colours back-panel faces orange.
+    [V], optional) colours back-panel faces orange. `overlay` (optional): a second mesh
+    (vertices [T, Vo, 3], faces [Fo, 3]) drawn grey in the same depth order, e.g. the
+    arms' link capsules (`mfjax.robot.capsule_mesh`); the axes then frame both.
     """
     path = _check_out(path)
     vertices = np.asarray(vertices, np.float64)
@@ -275,6 +278,18 @@ def render_mesh_gif(vertices, faces, path, fps: float = 10.0, view: str = "obliq
     if layer is not None:
         is_back = (np.asarray(layer)[faces] == 0).any(axis=1)
         base = np.where(is_back[:, None], _BACK[None], _FRONT[None])
+    if overlay is not None:
+        ov, of = np.asarray(overlay[0], np.float64), np.asarray(overlay[1], np.int64)
+        if ov.ndim != 3 or ov.shape[0] != vertices.shape[0] or ov.shape[-1] != 3:
+            raise ValueError(f"overlay vertices must have shape [{vertices.shape[0]}, Vo, 3], got {ov.shape}")
+        if of.ndim != 2 or of.shape[1] != 3 or of.min() < 0 or of.max() >= ov.shape[1]:
+            raise ValueError("overlay faces must be [Fo, 3] indices of the overlay vertices")
+        if not np.isfinite(ov).all():
+            raise ValueError("overlay vertices contain NaN or inf")
+        base = np.concatenate([np.tile(_FRONT, (len(faces), 1)) if base is None else base,
+                               np.tile(_OVERLAY, (len(of), 1))])
+        faces = np.concatenate([faces, of + vertices.shape[1]])
+        vertices = np.concatenate([vertices, ov], axis=1)
     xy_all, _ = _project(vertices.reshape(-1, 3), view)
     dpi = 100
     fig, ax = plt.subplots(figsize=(size_px / dpi, size_px / dpi), dpi=dpi)
