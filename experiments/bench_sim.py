@@ -61,6 +61,7 @@ def bench_ours(batch: int, steps: int, self_collision: bool, use_garments: bool,
   return dict(
       sim="mfjax-xpbd", device=jax.devices()[0].device_kind, batch=batch, vertices=v,
       substeps=params.substeps, iterations=params.iterations, self_collision=self_collision,
+      stretch_solver=params.stretch_solver,
       compile_s=round(compile_s, 2), wall_s=round(wall, 3), steps=steps,
       sim_s_per_wall_s_per_garment=round(sim_s / wall, 4),
       vertex_substeps_per_s=float(f"{batch * v * steps * params.substeps / wall:.4g}"),
@@ -134,6 +135,7 @@ def main(argv=None):
   ap.add_argument("--garments", action="store_true",
                   help="procedural T-shirts instead of the two-layer grid cloth")
   ap.add_argument("--side", type=int, default=32, help="grid cloth side (2 side^2 - 2 side verts)")
+  ap.add_argument("--stretch-solver", default="jacobi", choices=["jacobi", "gauss_seidel"])
   ap.add_argument("--oracle", type=int, default=0,
                   help="fold N garments per category (default sequences) under each of "
                        "--solvers and print the oracle success; skips the speed runs")
@@ -147,7 +149,7 @@ def main(argv=None):
   gpu = jax.devices()[0].platform != "cpu"
   batches = args.batch or ([1024, 4096] if gpu else [16])
   steps = args.steps or (30 if args.quick else 60)
-  params = sim.SimParams()
+  params = sim.SimParams(stretch_solver=args.stretch_solver)
   ours = {}
   for b in batches:
     for sc in (False, True):
@@ -165,9 +167,14 @@ def main(argv=None):
       mj[sc] = r
       print(json.dumps(r), flush=True)
     b = 16 if (16, True) in ours else batches[0]
+    # vs_mujoco: how fast each garment of our batch advances relative to MuJoCo's one
+    # garment; vs_mujoco_throughput: garment-seconds simulated per wall second (our batch
+    # of b garments vs MuJoCo's one), i.e. b x vs_mujoco.
     print(json.dumps({
         "vs_mujoco": round(ours[(b, True)]["sim_s_per_wall_s_per_garment"]
                            / mj[True]["sim_s_per_wall_s_per_garment"], 3),
+        "vs_mujoco_throughput": round(b * ours[(b, True)]["sim_s_per_wall_s_per_garment"]
+                                      / mj[True]["sim_s_per_wall_s_per_garment"], 3),
         "batch": b, "self_collision": True,
         "ours_sim_s_per_wall_s_per_garment": ours[(b, True)]["sim_s_per_wall_s_per_garment"],
         "mujoco_sim_s_per_wall_s": mj[True]["sim_s_per_wall_s_per_garment"],

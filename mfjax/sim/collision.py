@@ -19,9 +19,12 @@ from __future__ import annotations
 
 from typing import Sequence
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.custom_batching import custom_vmap
 
 from mfjax.sim.stretch import safe_norm
 
@@ -101,6 +104,45 @@ def build_neighbours_slot_major(x: jax.Array, vertex_mask: jax.Array, exclude_nb
   """`build_neighbours` on the solver's layouts: x float32 [3, V], exclude_nbr int32
   [Kx, V]; returns nbr int32 [K, V] and nbr_mask bool [K, V] (the same lists, transposed)
   and the same flags.
+
+  The outputs are integers and flags (no gradient flows through them; x enters through
+  `stop_gradient`). Under `vmap` on the CPU the garments are processed one after another
+  (`lax.map`): XLA:CPU's batched sort, gathers and scatter are ~1.6x slower per garment
+  than a loop of unbatched ones. Other backends batch as usual.
+  """
+  return _build_lists(jax.lax.stop_gradient(x), vertex_mask, exclude_nbr,
+                      jax.lax.stop_gradient(cutoff), cell_capacity, neighbour_capacity)
+
+
+@functools.lru_cache(maxsize=None)
+def _build_lists_fn(cell_capacity: int, neighbour_capacity: int):
+  """The build for static capacities, with its batching rule (see above)."""
+  def one(x, vertex_mask, exclude_nbr, cutoff):
+    return _build_lists_impl(x, vertex_mask, exclude_nbr, cutoff, cell_capacity,
+                             neighbour_capacity)
+
+  call = custom_vmap(one)
+
+  @call.def_vmap
+  def _rule(axis_size, in_batched, *args):
+    args = tuple(a if b else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a))
+                 for a, b in zip(args, in_batched))
+    if jax.default_backend() == "cpu":
+      out = jax.lax.map(lambda a: one(*a), args)
+    else:
+      out = jax.vmap(one)(*args)
+    return out, (True,) * 6
+
+  return call
+
+
+def _build_lists(x, vertex_mask, exclude_nbr, cutoff, cell_capacity, neighbour_capacity):
+  return _build_lists_fn(int(cell_capacity), int(neighbour_capacity))(
+      x, vertex_mask, exclude_nbr, jnp.asarray(cutoff, jnp.float32))
+
+
+def _build_lists_impl(x, vertex_mask, exclude_nbr, cutoff, cell_capacity, neighbour_capacity):
+  """The cell-list build of `build_neighbours_slot_major` (one garment).
 
   Every stage works on [slots, V] blocks (vectorised along V): the 9 x M candidates of
   each vertex in row-major (row, slot) order, compacted by a prefix sum.
