@@ -1,6 +1,7 @@
 """Scripted left-sleeve fold of a procedural T-shirt in the XPBD simulator, rendered to GIF.
 
   python -m experiments.sim_fold_demo [--out /tmp/sim_fold.gif] [--resolution 2000]
+                                      [--stretch-solver jacobi|gauss_seidel]
 
 Two grippers take the left cuff and the left sleeve top, carry them along an arc over the
 torso (mirror image across a vertical fold line just inside the left armpit), put them
@@ -69,16 +70,22 @@ def main(argv=None):
   ap.add_argument("--out", default="/tmp/sim_fold.gif")
   ap.add_argument("--resolution", type=int, default=2000)
   ap.add_argument("--seed", type=int, default=0)
+  ap.add_argument("--stretch-solver", default=None, choices=["jacobi", "gauss_seidel"],
+                  help="default: SimParams' default")
   args = ap.parse_args(argv)
   from mfjax.garments import sample_garments
   from mfjax.render import render_mesh_gif
   g = sample_garments(args.seed, "short-sleeve", 1, resolution=args.resolution)[0]
   t0 = time.perf_counter()
-  state, frames, model, fold_x = run_fold(g)
+  params = sim.SimParams()
+  if args.stretch_solver:
+    params = params.replace(stretch_solver=args.stretch_solver)
+  state, frames, model, fold_x = run_fold(g, params)
   wall = time.perf_counter() - t0
   render_mesh_gif(frames[:, : g.num_vertices], g.faces, args.out, fps=6, layer=g.layer)
   print(json.dumps({"gif": args.out, "garment": g.name, "vertices": g.num_vertices,
                     "frames": int(frames.shape[0]), "wall_s": round(wall, 1),
+                    "stretch_solver": params.stretch_solver,
                     "errors": sim.describe_errors(int(state.error_bits)),
                     "cell_capacity": model.cell_capacity,
                     "neighbour_capacity": model.neighbour_capacity}))
