@@ -146,3 +146,33 @@ def test_oracle_bottom_up_fold_halves_the_garment(folded_tank):
     np.testing.assert_allclose(res.grasp_paths[0, :, 0], res.plan.grasp_points[0], atol=1e-6)
     ids = res.grasp_vertex_ids[0]
     assert (ids[0] >= 0).sum() >= 1 and (ids[1] >= 0).sum() >= 1
+
+
+# The oracle's own quality on small garments of every category, through the dataset
+# generator's fold path (one compiled rollout for all stages): each default fold sequence
+# must reach the success criterion of `mfjax.metrics` (thresholds unchanged).
+ORACLE_SEED, ORACLE_RESOLUTION, ORACLE_GARMENTS = 0, 700, 1
+
+
+@pytest.fixture(scope="module")
+def oracle_metrics():
+    from mfjax.folding import generate as gen
+    from mfjax.garments.garment import CATEGORIES
+    config = gen.GenConfig(garments={c: ORACLE_GARMENTS for c in CATEGORIES},
+                           resolution=ORACLE_RESOLUTION, batch=ORACLE_GARMENTS,
+                           variants="default", seed=ORACLE_SEED, num_points=64)
+    folder = gen.ShardFolder(config)
+    out = {}
+    for spec in gen.plan_shards(config):
+        prep = gen.prepare_shard(config, spec)
+        (res,) = folder.fold([prep])
+        out[spec.category] = [
+            metrics.fold_metrics(spec.category, g.vertices, res.final[0][b, :g.num_vertices])
+            for b, g in enumerate(prep.garments)]
+    return out
+
+
+@pytest.mark.parametrize("category", ["no-sleeve", "short-sleeve", "long-sleeve", "pants"])
+def test_oracle_folds_succeed_on_every_category(oracle_metrics, category):
+    for m in oracle_metrics[category]:
+        assert m["success"], (category, m)

@@ -47,6 +47,10 @@ NUM_POINTS = 2048
 PAPER_GARMENTS = {"no-sleeve": 666, "short-sleeve": 121, "long-sleeve": 146, "pants": 277}
 # Garment ids are global: category c's garment i has id CATEGORY_ID_BASE * c + i.
 CATEGORY_ID_BASE = 100_000
+# Bumped whenever the fold plans or their timing change what the oracle does; part of the
+# config (and so of its hash): a dataset started by an older oracle is not resumed by a
+# newer one. 2: lift ratio 0.55 -> 0.3.
+ORACLE_VERSION = 2
 
 # Simulator capacities every shard is padded to (measured maxima of procedural garments:
 # V <= 1.01 x resolution, edges <= 2.97 V, faces <= 1.97 V, vertex degree <= 12, two-ring
@@ -120,8 +124,9 @@ class GenConfig:
     def to_json(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["garments"] = {c: int(self.garments.get(c, 0)) for c in CATEGORIES}
-        if not self.full_res:  # absent unless on: datasets without it keep their config hash
+        if not self.full_res:  # absent unless on
             del d["full_res"]
+        d["oracle_version"] = ORACLE_VERSION
         return d
 
     @property

@@ -58,7 +58,12 @@ class FoldTiming:
     move_frames: int = struct.field(pytree_node=False, default=14)
     steps_per_frame: int = struct.field(pytree_node=False, default=6)
     speed: float = struct.field(pytree_node=False, default=0.5)  # m/s along the path
-    lift_ratio: float = struct.field(pytree_node=False, default=0.55)  # lift / distance
+    # Peak lift / horizontal distance. Below 1/2 on purpose: at the top of the arc the
+    # gripper is above the fold line, and the cloth between the crease and the grasp is
+    # dist / 2 long, so a lift >= dist / 2 pulls it taut and drags the rest of the garment
+    # towards the crease (measured at 0.55: the stationary leg of pants dragged and the
+    # swinging leg landing crumpled, pants 0.68; 0.3 keeps slack).
+    lift_ratio: float = struct.field(pytree_node=False, default=0.3)
     place_height: float = struct.field(pytree_node=False, default=0.012)  # above the stack
 
     @property
