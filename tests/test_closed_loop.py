@@ -2,6 +2,7 @@
 by the evaluation tests): shapes, finiteness, grasps, batching, ablation switches."""
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -25,8 +26,14 @@ LOOP = LoopConfig(replan_frames=3, max_replans=2, settle_frames=1, steps_per_fra
 
 @pytest.fixture(scope="module")
 def planner():
-    return Planner(tc.init_params(CVAE, jax.random.PRNGKey(0)),
-                   cc.init_params(CONTACT, jax.random.PRNGKey(1), N), CVAE, CONTACT)
+    cvae = tc.init_params(CVAE, jax.random.PRNGKey(0))
+    # The output layer starts at zero: no planned motion, hence no contact to pick. Its
+    # bias alone moves every point along one smooth bottom-up-like path (normalised units),
+    # so the contact selection and the grippers have a motion to act on.
+    f = np.arange(1, CVAE.num_frames, dtype=np.float32)[:, None] / (CVAE.num_frames - 1)
+    path = np.concatenate([0 * f, 0.2 * f, 0.1 * np.sin(np.pi * f)], axis=1)
+    cvae["params"]["head_out"]["bias"] = jnp.asarray(path.reshape(-1))
+    return Planner(cvae, cc.init_params(CONTACT, jax.random.PRNGKey(1), N), CVAE, CONTACT)
 
 
 @pytest.fixture(scope="module")
@@ -62,10 +69,16 @@ def test_shapes_and_finiteness(batch_run, garments):
 
 def test_contacts_lie_on_the_garment(batch_run, garments):
     tr = batch_run["trace"]
+    model, _ = sim.build_batch(list(garments), sim.SimParams())
+    start = np.asarray(jax.vmap(lambda m: sim.init(
+        m, separate_iterations=episode.SEPARATE_ITERATIONS))(model).positions)
     for b, g in enumerate(garments):
+        assert tr.contact_valid[b, 0, 0].any(), "no contact chosen for a moving plan"
         c = tr.contacts[b, 0, 0][tr.contact_valid[b, 0, 0]]
-        d = np.min(np.linalg.norm(g.vertices[None] - c[:, None], axis=-1), axis=1)
-        assert np.all(d < 1e-4), d  # contacts are observed points (mesh vertices)
+        # The first plan observes the initial state (layers separated) at fixed vertex ids.
+        obs = start[b][episode.observation_ids(g.num_vertices, N, b)]
+        d = np.min(np.linalg.norm(obs[None] - c[:, None], axis=-1), axis=1)
+        assert np.all(d < 1e-4), d  # contacts are observed points
         # Two-gripper stage, first grasp restricted to the lower half of the garment.
         lo = 0.5 * (g.vertices[:, 1].min() + g.vertices[:, 1].max())
         assert np.all(c[:, 1] <= lo + 0.02)  # the observed cloud's own middle

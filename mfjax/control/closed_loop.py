@@ -42,6 +42,13 @@ ROBOTS = ("floating", "arm")
 OBSERVATIONS = ("vertices", "camera")
 
 
+def selection_for(num_points: int) -> contact_sel.SelectionConfig:
+    """The contact selection for clouds of `num_points` points: MetaFold's NMS support of
+    10 top points is for 2048-point clouds, so it scales with the cloud (as in training's
+    held-out evaluation); everything else is the default."""
+    return contact_sel.SelectionConfig(nms_min_neighbors=max(1, round(10 * num_points / 2048)))
+
+
 @struct.dataclass
 class LoopConfig:
     """Static settings of the closed loop.
@@ -232,7 +239,7 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
             else:
                 c = contact_sel.select_contacts(planner.contact_params, planner.contact_config,
                                                 pts, goal, k_cont, num_grippers, region,
-                                                config.num_samples)
+                                                config.num_samples, selection_for(pts.shape[0]))
             if arm_mode:
                 # Which arm takes which contact, and the arms' start, at the stage's first
                 # plan only (r is not batched: a real branch under vmap too).
