@@ -9,20 +9,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from loop_models import N, moving_planner
 from mfjax import robot, sim
 from mfjax.control import episode
-from mfjax.control.closed_loop import LoopConfig, Planner
+from mfjax.control.closed_loop import LoopConfig
 from mfjax.garments import sample_garments
-from mfjax.models import contact_cvae as cc
-from mfjax.models import trajectory_cvae as tc
-from mfjax.models.pointnet2 import SALevel
 
-N = 128
-CVAE = tc.CVAEConfig(num_points=N, text_dim=8, lang_dim=16, latent_dim=8, d_model=32,
-                     num_heads=2, enc_layers=1, dec_layers=1, num_tokens=32,
-                     sa_levels=(SALevel(32, 0.3, 8, (16, 32)), SALevel(8, 0.6, 8, (32, 32))),
-                     global_mlp=(32, 64), fp_mlps=((64, 32), (32, 32), (32, 32)), head_mlp=(32,))
-CONTACT = cc.tiny_config(N)
 # "no_contact" picks among the most-moving points: valid grasps without a trained model.
 # One compiled loop for every test: the arms, observing through the camera.
 ARM = LoopConfig(replan_frames=3, max_replans=2, settle_frames=2, steps_per_frame=2,
@@ -32,14 +24,7 @@ FRAME_DT = ARM.steps_per_frame / 60.0
 
 @pytest.fixture(scope="module")
 def planner():
-    cvae = tc.init_params(CVAE, jax.random.PRNGKey(0))
-    # The output layer starts at zero (no motion, so no grasp). Its bias alone makes every
-    # point follow one smooth bottom-up-like path (normalised units: +0.5 in y, lifted
-    # 0.25 on the way), so the grippers have something to execute.
-    f = np.arange(1, CVAE.num_frames, dtype=np.float32)[:, None] / (CVAE.num_frames - 1)
-    path = np.concatenate([0 * f, 0.5 * f, 0.25 * np.sin(np.pi * f)], axis=1)
-    cvae["params"]["head_out"]["bias"] = jnp.asarray(path.reshape(-1))
-    return Planner(cvae, cc.init_params(CONTACT, jax.random.PRNGKey(1), N), CVAE, CONTACT)
+    return moving_planner(advance=0.5, lift=0.25)
 
 
 @pytest.fixture(scope="module")

@@ -1,0 +1,31 @@
+"""Small random-weight planners shared by the closed-loop tests (not a test module)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mfjax.control.closed_loop import Planner
+from mfjax.models import contact_cvae as cc
+from mfjax.models import trajectory_cvae as tc
+from mfjax.models.pointnet2 import SALevel
+
+N = 128
+CVAE = tc.CVAEConfig(num_points=N, text_dim=8, lang_dim=16, latent_dim=8, d_model=32,
+                     num_heads=2, enc_layers=1, dec_layers=1, num_tokens=32,
+                     sa_levels=(SALevel(32, 0.3, 8, (16, 32)), SALevel(8, 0.6, 8, (32, 32))),
+                     global_mlp=(32, 64), fp_mlps=((64, 32), (32, 32), (32, 32)), head_mlp=(32,))
+CONTACT = cc.tiny_config(N)
+
+
+def moving_planner(advance: float, lift: float) -> Planner:
+    """Random-weight models whose plan moves every point along one smooth path.
+
+    The CVAE's output layer starts at zero (no planned motion, so no contact and no
+    grasp); its bias alone makes every point advance `advance` in y and rise up to `lift`
+    on the way (normalised units), so selection and grippers have a motion to act on.
+    """
+    cvae = tc.init_params(CVAE, jax.random.PRNGKey(0))
+    f = np.arange(1, CVAE.num_frames, dtype=np.float32)[:, None] / (CVAE.num_frames - 1)
+    path = np.concatenate([0 * f, advance * f, lift * np.sin(np.pi * f)], axis=1)
+    cvae["params"]["head_out"]["bias"] = jnp.asarray(path.reshape(-1))
+    return Planner(cvae, cc.init_params(CONTACT, jax.random.PRNGKey(1), N), CVAE, CONTACT)
