@@ -29,3 +29,17 @@ def moving_planner(advance: float, lift: float) -> Planner:
     path = np.concatenate([0 * f, advance * f, lift * np.sin(np.pi * f)], axis=1)
     cvae["params"]["head_out"]["bias"] = jnp.asarray(path.reshape(-1))
     return Planner(cvae, cc.init_params(CONTACT, jax.random.PRNGKey(1), N), CVAE, CONTACT)
+
+
+def two_tshirts():
+    """Two small T-shirts (about 300 vertices each) for compile-light loops."""
+    from mfjax.garments import sample_garments
+    return sample_garments(2, "short-sleeve", 2, resolution=300)
+
+
+def bottom_up_stage():
+    """One two-gripper stage with a random 8-d text embedding (the tiny CVAE's text_dim)."""
+    from mfjax.control import episode
+    rng = np.random.default_rng(0)
+    return episode.StagePlan(["short-sleeve/bottom-up"],
+                             rng.normal(size=(1, 8)).astype(np.float32), (2,), [1.0])

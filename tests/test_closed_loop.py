@@ -5,11 +5,10 @@ import jax
 import numpy as np
 import pytest
 
-from loop_models import N, moving_planner
+from loop_models import N, bottom_up_stage, moving_planner, two_tshirts
 from mfjax import sim
 from mfjax.control import episode
 from mfjax.control.closed_loop import LoopConfig
-from mfjax.garments import sample_garments
 
 LOOP = LoopConfig(replan_frames=3, max_replans=2, settle_frames=1, steps_per_frame=2,
                   num_samples=8)
@@ -22,16 +21,13 @@ def planner():
 
 @pytest.fixture(scope="module")
 def garments():
-    return sample_garments(2, "short-sleeve", 2, resolution=300)
+    return two_tshirts()
 
 
 @pytest.fixture(scope="module")
 def stages():
-    rng = np.random.default_rng(0)
-    # One two-gripper stage keeps compile time small; one-gripper stages are exercised by
-    # the evaluation tests with the shipped models.
-    return episode.StagePlan(["short-sleeve/bottom-up"],
-                             rng.normal(size=(1, 8)).astype(np.float32), (2,), [1.0])
+    # One two-gripper stage keeps compile time small.
+    return bottom_up_stage()
 
 
 @pytest.fixture(scope="module")

@@ -9,11 +9,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from loop_models import N, moving_planner
+from loop_models import N, bottom_up_stage, moving_planner, two_tshirts
 from mfjax import robot, sim
 from mfjax.control import episode
 from mfjax.control.closed_loop import LoopConfig
-from mfjax.garments import sample_garments
 
 # "no_contact" picks among the most-moving points: valid grasps without a trained model.
 # One compiled loop for every test: the arms, observing through the camera.
@@ -29,14 +28,13 @@ def planner():
 
 @pytest.fixture(scope="module")
 def garments():
-    return sample_garments(2, "short-sleeve", 2, resolution=300)
+    return two_tshirts()
 
 
 @pytest.fixture(scope="module")
 def stages():
-    rng = np.random.default_rng(0)
-    return episode.StagePlan(["short-sleeve/bottom-up"],
-                             rng.normal(size=(1, 8)).astype(np.float32), (2,), [1.0])
+    # One two-gripper stage keeps compile time small.
+    return bottom_up_stage()
 
 
 @pytest.fixture(scope="module")
