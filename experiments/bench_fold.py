@@ -58,15 +58,14 @@ def main(argv=None) -> int:
     for b in args.batches:
         garments = sample_garments(args.seed, args.category, b, resolution=args.resolution)
         t0 = time.perf_counter()
-        out = episode.run_closed_loop(planner, garments, stages, seed=args.seed, config=config)
-        jax.block_until_ready(out["final"])
+        # run_closed_loop returns host arrays, so each call's time includes its completion.
+        episode.run_closed_loop(planner, garments, stages, seed=args.seed, config=config)
         first = time.perf_counter() - t0
         times = []
         for r in range(args.repeats):
             t0 = time.perf_counter()
-            out = episode.run_closed_loop(planner, garments, stages, seed=args.seed + 1 + r,
-                                          config=config)
-            jax.block_until_ready(out["final"])
+            episode.run_closed_loop(planner, garments, stages, seed=args.seed + 1 + r,
+                                    config=config)
             times.append(time.perf_counter() - t0)
         sec = statistics.median(times)
         line = {"device": device, "what": "closed_loop", "category": args.category,

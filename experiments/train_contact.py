@@ -104,16 +104,14 @@ def main(argv=None) -> int:
     if test_recs is None:
         test_recs = tr._load_records(args.data, args.eval_split)
     num_points = test_recs["traj"].shape[2]
-    nmin = args.nms_min_neighbors
-    if nmin is None:
-        nmin = max(1, round(10 * num_points / 2048))
-    sel = SelectionConfig(nms_min_neighbors=nmin)
+    sel = (SelectionConfig.for_points(num_points) if args.nms_min_neighbors is None
+           else SelectionConfig(nms_min_neighbors=args.nms_min_neighbors))
     res = {}
     for name, abl in (("model", False), ("without_mf", True)):
         res[name] = tr.evaluate(params, mc, records=test_recs, split=args.eval_split,
                                 num_samples=args.eval_samples, selection=sel,
                                 max_records=args.eval_max_records, ablation=abl)
-    res["selection"] = {"nms_min_neighbors": nmin}
+    res["selection"] = {"nms_min_neighbors": sel.nms_min_neighbors}
     (workdir / "eval.json").write_text(json.dumps(res, indent=2))
     print(json.dumps({k: res[k]["overall"] for k in ("model", "without_mf")}))
     return 0

@@ -42,13 +42,6 @@ ROBOTS = ("floating", "arm")
 OBSERVATIONS = ("vertices", "camera")
 
 
-def selection_for(num_points: int) -> contact_sel.SelectionConfig:
-    """The contact selection for clouds of `num_points` points: MetaFold's NMS support of
-    10 top points is for 2048-point clouds, so it scales with the cloud (as in training's
-    held-out evaluation); everything else is the default."""
-    return contact_sel.SelectionConfig(nms_min_neighbors=max(1, round(10 * num_points / 2048)))
-
-
 @struct.dataclass
 class LoopConfig:
     """Static settings of the closed loop.
@@ -237,9 +230,10 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
                 c = contact_sel.select_without_model(pts, goal, k_cont, num_grippers, region,
                                                      config.num_samples)
             else:
+                selection = contact_sel.SelectionConfig.for_points(pts.shape[0])
                 c = contact_sel.select_contacts(planner.contact_params, planner.contact_config,
                                                 pts, goal, k_cont, num_grippers, region,
-                                                config.num_samples, selection_for(pts.shape[0]))
+                                                config.num_samples, selection)
             if arm_mode:
                 # Which arm takes which contact, and the arms' start, at the stage's first
                 # plan only (r is not batched: a real branch under vmap too).

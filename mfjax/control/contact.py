@@ -60,6 +60,12 @@ class SelectionConfig:
     keep_radius: float = 0.2         # later steps of a stage: stay near the first grasp
     motion_fraction: float = 0.1     # "w/o MF": sample among this most-moving fraction
 
+    @classmethod
+    def for_points(cls, num_points: int) -> "SelectionConfig":
+        """The default selection for clouds of `num_points` points: MetaFold's NMS support
+        of 10 top points is for 2048-point clouds, so it scales with the cloud."""
+        return cls(nms_min_neighbors=max(1, round(10 * num_points / 2048)))
+
     def __post_init__(self):
         if not 0.0 < self.top_fraction <= 1.0:
             raise ValueError(f"SelectionConfig.top_fraction must be in (0, 1], got {self.top_fraction}")
