@@ -62,8 +62,11 @@ def test_select_contacts_jit_end_to_end(setup):
     mask = ct.lower_half_mask(jnp.asarray(traj[0]))
     kw = dict(num_grippers=2, num_samples=32, selection=ct.SelectionConfig(nms_min_neighbors=2))
     c1 = f(params, cfg, traj[0], traj[10], jax.random.key(1), region_mask=mask, **kw)
+    # (jit caches are shared by every wrapper of the same function and options, so other
+    # test modules' calls may already be in it: count the growth.)
+    compiled = f._cache_size()
     c2 = f(params, cfg, traj[5], traj[15], jax.random.key(2), region_mask=mask, **kw)
-    assert f._cache_size() == 1  # a second cloud does not recompile
+    assert f._cache_size() == compiled  # a second cloud does not recompile
     for c in (c1, c2):
         assert c.position.shape == (2, 3) and c.direction.shape == (2, 3)
         assert c.vertex_index.dtype == jnp.int32 and c.valid.dtype == jnp.bool_

@@ -295,12 +295,18 @@ def init_params(config: ContactConfig, key: jax.Array, num_points: int = 2048) -
         raise ValueError(f"init_params: num_points {num_points} < the first SA level's "
                          f"{config.sa_levels[0].num_points} centres")
     model = ContactCVAE(config)
-    k1, k2 = jax.random.split(key)
-    pts = jax.random.uniform(k1, (num_points, 3), minval=-0.3, maxval=0.3)
-    inputs = prepare_inputs(pts, pts, config)
-    heat = jnp.zeros((num_points,))
-    direction = jnp.zeros((num_points, 3))
-    return model.init(k2, inputs, heat, direction, k2)["params"]
+
+    # One compiled call: op-by-op (eager) initialisation is tens of seconds on a CPU.
+    @jax.jit
+    def init(key):
+        k1, k2 = jax.random.split(key)
+        pts = jax.random.uniform(k1, (num_points, 3), minval=-0.3, maxval=0.3)
+        inputs = prepare_inputs(pts, pts, config)
+        heat = jnp.zeros((num_points,))
+        direction = jnp.zeros((num_points, 3))
+        return model.init(k2, inputs, heat, direction, k2)["params"]
+
+    return init(key)
 
 
 # Fixed key for the farthest-point-sampling start at inference: the condition is a

@@ -263,7 +263,9 @@ def init_params(config: CVAEConfig, key: jax.Array) -> dict:
     pts = jnp.zeros((config.num_points, 3)).at[:, 0].set(jnp.linspace(-1, 1, config.num_points))
     off = jnp.zeros((config.num_future, config.num_points, 3))
     txt = jnp.zeros((config.text_dim,))
-    return TrajectoryCVAE(config).init(k1, pts, off, txt, k2)
+    # One compiled call: op-by-op (eager) initialisation of the PointNet++ and
+    # transformers is tens of seconds on a CPU.
+    return jax.jit(TrajectoryCVAE(config).init)(k1, pts, off, txt, k2)
 
 
 def num_params(params) -> int:
