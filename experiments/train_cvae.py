@@ -48,6 +48,9 @@ def parse_args(argv=None):
     p.add_argument("--beta", type=float, default=0.01, help="KL weight")
     p.add_argument("--chamfer-weight", type=float, default=0.0)
     p.add_argument("--no-augment", action="store_true", help="turn every augmentation off")
+    p.add_argument("--camera-prob", type=float, default=TrainConfig.camera_prob,
+                   help="augmentation: probability of training on the top-down camera's view "
+                        "of the observation (hidden points replaced, depth noise)")
     p.add_argument("--no-paraphrase", action="store_true",
                    help="train on each record's own text only")
     p.add_argument("--embeddings", help=".npz of precomputed text embeddings (texts, "
@@ -76,10 +79,11 @@ def train_config(args):
                      weight_decay=args.weight_decay, clip_norm=args.clip_norm,
                      beta_kl=args.beta, chamfer_weight=args.chamfer_weight, seed=args.seed,
                      save_every=args.save_every, log_every=args.log_every,
-                     rotation_deg=args.rotation_deg, paraphrase=not args.no_paraphrase)
+                     rotation_deg=args.rotation_deg, paraphrase=not args.no_paraphrase,
+                     camera_prob=args.camera_prob)
     if args.no_augment:
         tc = dataclasses.replace(tc, start_frame_prob=0.0, occlusion_prob=0.0,
-                                 rotation_deg=0.0, height_scale=(1.0, 1.0))
+                                 rotation_deg=0.0, height_scale=(1.0, 1.0), camera_prob=0.0)
     return tc
 
 

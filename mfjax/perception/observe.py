@@ -9,7 +9,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from mfjax.perception.camera import Camera, backproject
-from mfjax.perception.raster import add_depth_noise, render_depth
+from mfjax.perception.raster import add_depth_noise, render_capsules, render_depth
 
 
 def sample_masked_points(key: jax.Array, points: jax.Array, mask: jax.Array, num_points: int):
@@ -28,13 +28,18 @@ def sample_masked_points(key: jax.Array, points: jax.Array, mask: jax.Array, num
 
 def observe(cam: Camera, vertices: jax.Array, faces: jax.Array, key: jax.Array, *,
             num_points: int = 2048, noise: bool = True, tile: int = 16,
-            face_mask: jax.Array | None = None, table_height: float = 0.0):
+            face_mask: jax.Array | None = None, table_height: float = 0.0,
+            occluders=None):
     """Partial point cloud of what the camera sees of the garment.
 
     Args:
       cam: Camera (e.g. `d435()`).
       vertices: float32 [V, 3]; faces: int32 [F, 3] (face_mask bool [F] for padding).
       key: PRNG key (noise and sampling).
+      occluders: optional capsules (p0 [L, 3], p1 [L, 3], radius [L]) between the camera
+        and the garment (the arms' links, `robot.camera_capsules`): the camera sees them,
+        and the garment mask (a segmenter's) excludes their pixels, so the garment under
+        them is not observed.
     Returns:
       (points float32 [num_points, 3] table frame, count int32 [] garment pixels seen,
        overflow bool [] a triangle exceeded the raster tile).
@@ -42,6 +47,10 @@ def observe(cam: Camera, vertices: jax.Array, faces: jax.Array, key: jax.Array, 
     k_noise, k_pick = jax.random.split(key)
     depth, mask, overflow = render_depth(cam, vertices, faces, face_mask, tile=tile,
                                          table_height=table_height)
+    if occluders is not None:
+        arm = render_capsules(cam, *occluders)
+        mask = mask & (depth < arm)
+        depth = jnp.minimum(depth, arm)
     if noise:
         depth = add_depth_noise(k_noise, depth)
     pts = backproject(cam, depth)

@@ -107,3 +107,49 @@ def to_uint16_mm(depth) -> np.ndarray:
     d = np.asarray(depth, np.float64)
     mm = np.where((d > 0) & (d < 65.0), np.round(d * 1000.0), 0.0)
     return mm.astype(np.uint16)
+
+
+def render_capsules(cam: Camera, p0: jax.Array, p1: jax.Array, radius: jax.Array) -> jax.Array:
+    """Depth [H, W] (m, along the optical axis) of the nearest of L capsules (segments
+    p0 -> p1 [L, 3], table frame, radius [L]) on every pixel ray; FAR where none is hit.
+
+    Exact ray-capsule intersection (the cylinder's side, else the nearer end sphere),
+    analytic per pixel and capsule: H * W * L tests, no tile. Used for what stands between
+    the camera and the garment (the arms' links: `observe(occluders=...)`)."""
+    rays = pixel_rays(cam)                                   # [H, W, 3], camera frame, z = 1
+    norm = jnp.linalg.norm(rays, axis=-1)
+    rd = rays / norm[..., None]                              # unit directions
+    r = cam.cam_to_table[:3, :3]
+    a = (p0.astype(jnp.float32) - cam.cam_to_table[:3, 3]) @ r    # camera frame [L, 3]
+    b = (p1.astype(jnp.float32) - cam.cam_to_table[:3, 3]) @ r
+
+    def one(best, cap):
+        pa, pb, rad = cap
+        ba = pb - pa
+        oa = -pa                                             # ray origin (camera centre) - a
+        baba = jnp.dot(ba, ba)
+        bard = rd @ ba                                       # [H, W]
+        baoa = jnp.dot(ba, oa)
+        rdoa = rd @ oa
+        oaoa = jnp.dot(oa, oa)
+        qa = baba - bard * bard
+        qb = baba * rdoa - baoa * bard
+        qc = baba * oaoa - baoa * baoa - rad * rad * baba
+        h = qb * qb - qa * qc
+        t_side = (-qb - jnp.sqrt(jnp.maximum(h, 0.0))) / jnp.where(jnp.abs(qa) > 1e-12, qa, 1e-12)
+        y = baoa + t_side * bard
+        side = (h >= 0) & (jnp.abs(qa) > 1e-12) & (y > 0) & (y < baba) & (t_side > 0)
+        # End spheres: the one on the side of the cylinder's hit parameter.
+        oc = jnp.where((y <= 0)[..., None], oa, -pb)         # ray origin - sphere centre
+        b2 = jnp.sum(rd * oc, axis=-1)
+        c2 = jnp.sum(oc * oc, axis=-1) - rad * rad
+        h2 = b2 * b2 - c2
+        t_cap = -b2 - jnp.sqrt(jnp.maximum(h2, 0.0))
+        cap_hit = (h2 >= 0) & (t_cap > 0)
+        t = jnp.where(side, t_side, jnp.where(cap_hit, t_cap, jnp.inf))
+        return jnp.minimum(best, t), None
+
+    best, _ = jax.lax.scan(one, jnp.full(rd.shape[:2], jnp.inf, jnp.float32),
+                           (a, b, radius.astype(jnp.float32)))
+    depth = best / norm                                      # distance along the ray -> depth
+    return jnp.where(jnp.isfinite(depth), depth, FAR)

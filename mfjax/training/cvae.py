@@ -33,6 +33,7 @@ from mfjax.training.optim import TrainState
 from mfjax.models.trajectory_cvae import (CVAEConfig, TrajectoryCVAE, init_params,
                                           normalize, num_params, sample_trajectory)
 from mfjax.training import mesh as mesh_lib
+from mfjax.training.camera_aug import camera_augment, fill_from_visible
 from mfjax.training.checkpoint import CheckpointManager
 from mfjax.training.config import JsonConfig
 from mfjax.training.metrics import MetricsWriter, Progress
@@ -50,7 +51,10 @@ class TrainConfig(JsonConfig):
     `occlusion_max_fraction` of the cloud's extent) is cut out of the observation and its
     points are replaced by copies of random visible points (N stays static and every slot
     keeps a real trajectory); rotation about the vertical through the centroid by up to
-    ±`rotation_deg`; heights scaled by a factor in `height_scale`.
+    ±`rotation_deg`; heights scaled by a factor in `height_scale`. With probability
+    `camera_prob` (default 0: off) the observation is what the top-down D435 sees
+    (`training.camera_aug`: points under other layers replaced, depth noise), applied
+    after the start frame is chosen.
     """
 
     steps: int = 4000
@@ -72,6 +76,7 @@ class TrainConfig(JsonConfig):
     rotation_deg: float = 30.0
     height_scale: tuple[float, float] = (0.9, 1.1)
     paraphrase: bool = True
+    camera_prob: float = 0.0
 
 
 # --------------------------------------------------------------------------- augmentation
@@ -85,6 +90,10 @@ def augment(traj: jax.Array, key: jax.Array, tc: TrainConfig) -> jax.Array:
         s = jax.random.randint(k_sf, (), 1, min(tc.max_start_frame, m - 1) + 1)
         s = jnp.where(jax.random.uniform(k_s) < tc.start_frame_prob, s, 0)
         traj = traj[jnp.minimum(s + jnp.arange(m), m - 1)]
+    # What the top-down camera sees of the observation (hidden points replaced by copies
+    # of visible ones with their own futures, depth noise): `camera_aug`.
+    if tc.camera_prob > 0:
+        traj = camera_augment(traj, jax.random.fold_in(key, 8), tc.camera_prob)
     # Ball occlusion of the observation; occluded slots copy random visible points.
     if tc.occlusion_prob > 0 and tc.occlusion_max_fraction > 0:
         p0 = traj[0]
@@ -94,14 +103,8 @@ def augment(traj: jax.Array, key: jax.Array, tc: TrainConfig) -> jax.Array:
         occluded = jnp.linalg.norm(p0 - centre, axis=-1) < radius
         occluded = occluded & (jax.random.uniform(k_o) < tc.occlusion_prob)
         occluded = occluded & (jnp.sum(~occluded) > 0)
-        # Uniform donors among the visible points: the r-th visible point is where their
-        # running count first exceeds r (no [N, N] categorical draw).
-        visible = ~occluded
-        num_visible = jnp.sum(visible)
-        rank = jnp.minimum((jax.random.uniform(k_ov, (n,)) * num_visible).astype(jnp.int32),
-                           num_visible - 1)
-        donors = jnp.searchsorted(jnp.cumsum(visible, dtype=jnp.int32), rank + 1, side="left")
-        traj = traj[:, jnp.where(occluded, donors, jnp.arange(n))]
+        # Uniform donors among the visible points.
+        traj = traj[:, fill_from_visible(k_ov, ~occluded)]
     # Rotation about the vertical axis through the frame-0 centroid.
     if tc.rotation_deg > 0:
         a = jnp.deg2rad(tc.rotation_deg) * jax.random.uniform(k_r, (), minval=-1.0, maxval=1.0)
