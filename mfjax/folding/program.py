@@ -90,13 +90,9 @@ def plan_stage_inputs(model: sim.ClothModel, state: sim.ClothState, keypoints, c
 
 def fold_stage(model: sim.ClothModel, state: sim.ClothState, keypoints, category: str,
                side: str, timing: FoldTiming, self_collision: bool = True):
-    """Runs one heuristic fold stage for one garment.
+    """Runs one heuristic fold stage for one garment: `plan_stage_inputs` (same
+    arguments), then the simulator rollout (`self_collision` static).
 
-    Args:
-      model, state: one garment's ClothModel and current ClothState.
-      keypoints: dict name -> int32 scalar vertex id.
-      category, side: static stage selector.
-      timing: FoldTiming (static).
     Returns:
       (new state, StageResult).
     """
