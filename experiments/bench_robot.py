@@ -141,7 +141,7 @@ def main(argv=None) -> int:
             gs = sample_garments(1, "short-sleeve", b, resolution=args.resolution)
             model, _ = sim.build_batch(gs)
             state = jax.jit(jax.vmap(lambda m: sim.init(m)))(model)
-            setup = robot.make_arm_setup([float(np.abs(g.vertices[:, 0]).max()) for g in gs], arm=arm)
+            setup = robot.make_arm_setup(vertices=[g.vertices for g in gs], arm=arm)
             y0 = np.array([g.vertices[:, 1].min() + 0.02 for g in gs], np.float32)
             grip = np.stack([np.stack([-0.15 + 0 * y0, y0, 0.006 + 0 * y0], -1),
                              np.stack([0.15 + 0 * y0, y0, 0.006 + 0 * y0], -1)], 1)  # [B, 2, 3]

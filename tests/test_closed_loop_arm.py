@@ -188,6 +188,35 @@ def test_camera_loop_sees_the_top_surface(arm_run, garments):
                 assert np.min(np.linalg.norm(cam.points[b, 0, r] - c[r, gi], axis=-1)) < 1e-6
 
 
+def test_camera_does_not_see_through_the_arms(arm_run, garments):
+    # A later plan observes while the arms hold the cloth: no observed point lies behind
+    # a link, palm or finger (the camera's line of sight), though the garment does.
+    arm = episode.default_arm()
+    cam = episode.hardware_inputs(garments, ARM)[3]
+    c = np.asarray(cam.cam_to_table[:3, 3])
+    tr = arm_run["trace"]
+    hidden_any = 0
+    for b, g in enumerate(garments):
+        m = jax.tree.map(lambda a: jnp.asarray(a[b]), arm_run["mounts"])
+        for r in range(1, ARM.max_replans):
+            q = jnp.asarray(tr.arm.q[b, r * ARM.replan_frames - 1])  # the arms when it looked
+            p0, p1, rad = (np.asarray(a).reshape((-1,) + a.shape[2:]) for a in jax.vmap(
+                lambda mm, qq: robot.camera_capsules(arm, mm, qq))(m, q))
+
+            def behind(pts):
+                s = np.linspace(0.0, 0.98, 200)[None, :, None, None]
+                line = c + s * (pts[:, None, None, :] - c)              # [P, 200, 1, 3]
+                ab = p1 - p0
+                u = np.clip(np.einsum("psld,ld->psl", line - p0, ab) / np.sum(ab * ab, -1), 0, 1)
+                d = np.linalg.norm(line - (p0 + u[..., None] * ab), axis=-1)
+                return (d < rad - 1e-3).any(axis=(1, 2))
+
+            assert not behind(tr.camera.points[b, 0, r]).any()
+            verts = arm_run["frames"][b, r * ARM.replan_frames - 1, : g.num_vertices]
+            hidden_any += int(behind(verts).sum())
+    assert hidden_any > 0  # the arms did stand between the camera and the garment
+
+
 def test_gif_draws_the_arms(tmp_path, arm_run, garments):
     from PIL import Image
 
@@ -205,3 +234,34 @@ def test_gif_draws_the_arms(tmp_path, arm_run, garments):
     assert a.shape == b.shape and np.abs(a - b).mean() > 1.0  # the arms change the picture
     with pytest.raises(ValueError, match="overlay"):
         render.render_mesh_gif(frames, g.faces, tmp_path / "bad.gif", overlay=(ov_v[:1], ov_f))
+
+
+def test_contact_ensemble_runs_only_at_a_stage_first_plan(planner, garments, stages):
+    # Later plans keep the held grasp, so the ensemble sits in a branch taken at the
+    # stage's first plan only: every op of the ensemble's sample axis (7 samples) is
+    # inside a `cond` of the traced floating loop (tracing only; nothing compiles).
+    from mfjax.control.closed_loop import fold_closed_loop
+
+    cfg = LoopConfig(replan_frames=2, max_replans=3, settle_frames=0, steps_per_frame=1,
+                     num_samples=7)
+    model, _ = sim.build_batch(list(garments[:1]), sim.SimParams())
+    one = jax.tree.map(lambda a: a[0], model)
+    state = sim.init(one)
+    ids = jnp.asarray(episode.observation_ids(garments[0].num_vertices, N, 0))
+    jaxpr = jax.make_jaxpr(lambda s, k: fold_closed_loop(
+        planner, one, s, ids, jnp.asarray(stages.embeddings), (2,), k, cfg))(state, jax.random.PRNGKey(0))
+    found = {True: 0, False: 0}
+
+    def walk(jx, in_cond):
+        for eqn in jx.eqns:
+            if any(getattr(v.aval, "shape", ())[:1] == (cfg.num_samples,) for v in eqn.outvars):
+                found[in_cond] += 1
+            for name, val in eqn.params.items():
+                subs = val if isinstance(val, (tuple, list)) else (val,)
+                for sub in subs:
+                    sub = getattr(sub, "jaxpr", sub)
+                    if hasattr(sub, "eqns"):
+                        walk(sub, in_cond or eqn.primitive.name == "cond")
+
+    walk(jaxpr.jaxpr, False)
+    assert found[True] > 50 and found[False] == 0, found

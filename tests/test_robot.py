@@ -254,3 +254,32 @@ def test_capsule_mesh():
                                 jnp.asarray(r, jnp.float32), segments=8)
     np.testing.assert_allclose(vj, v, atol=1e-6)
     np.testing.assert_array_equal(fj, f)
+
+
+def test_outline_mounts_clear_the_garment_and_reach_both_sides(arm):
+    # The side folds grasp a cuff and the hem corner of one side with two grippers, so
+    # both arms must reach both; the bases stand beside the torso, below the sleeves.
+    from mfjax.garments import sample_garments
+
+    g = sample_garments(1234, "short-sleeve", 1, resolution=300)[0]
+    v = np.asarray(g.vertices)
+    mounts = robot.outline_mounts([v], y_fraction=0.45, clearance=0.12)
+    pos = np.asarray(mounts.pos)[0]
+    assert pos[0, 0] < 0 < pos[1, 0] and np.allclose(pos[:, 2], 0.0)
+    np.testing.assert_allclose(pos[:, 1], v[:, 1].min() + 0.45 * np.ptp(v[:, 1]), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(mounts.yaw)[0], [0.0, np.pi])
+    for a in range(2):  # as near as the clearance allows (brute force over the vertices)
+        side = v[np.sign(v[:, 0]) == np.sign(pos[a, 0])]
+        d = np.linalg.norm(side[:, :2] - pos[a, :2], axis=1)
+        assert abs(d.min() - 0.12) < 1e-5
+    assert np.abs(pos[:, 0]).max() < np.abs(v[:, 0]).max()  # nearer than the cuffs
+    lo = v[v[:, 1] < v[:, 1].min() + 0.02]
+    targets = np.stack([v[np.argmin(v[:, 0])], v[np.argmax(v[:, 0])],       # cuffs
+                        lo[np.argmin(lo[:, 0])], lo[np.argmax(lo[:, 0])]])  # hem corners
+    reach = jax.jit(lambda m, p: robot.reachability(arm, m, p, jax.random.PRNGKey(0)))
+    m0 = jax.tree.map(lambda a: a[0], mounts)
+    assert np.asarray(reach(m0, jnp.asarray(targets))).all()
+    # Beside the garment's widest point on its middle line, the far hem corner is out of reach.
+    old = robot.garment_mounts(np.float32(np.abs(v[:, 0]).max()))
+    ok_old = np.asarray(reach(old, jnp.asarray(targets)))
+    assert not ok_old[0, 3] and not ok_old[1, 2]

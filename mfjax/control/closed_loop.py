@@ -22,7 +22,8 @@ plan, IK joint paths within joint and speed limits, the simulator's grippers at 
 fingertips, the links collision capsules for the cloth, unreachable grasps skipped and
 every unreachable / colliding waypoint counted); with `observe="camera"` each plan sees
 the partial point cloud of a top-down D435 (`mfjax.perception.observe`) instead of fixed
-vertex ids, and a held grasp is the observed point nearest its gripper.
+vertex ids (with the arms, their links and fingers hide the garment under them), and a
+held grasp is the observed point nearest its gripper.
 """
 
 from __future__ import annotations
@@ -196,10 +197,16 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
             kk, k_plan, k_cont = jax.random.split(kk, 3)
             ext_out = {}
             if camera_mode:
+                occluders = None
+                if arm_mode:  # The camera sees the arms, not the garment under them.
+                    caps = jax.vmap(lambda m, qq: robot.camera_capsules(arm_setup.arm, m, qq))(
+                        arm_setup.mounts, ext["q"])
+                    occluders = tuple(a.reshape((-1,) + a.shape[2:]) for a in caps)
                 pts, count, overflow = perception.observe(
                     camera, st.positions, model.faces, jax.random.fold_in(k_plan, 1),
                     num_points=point_ids.shape[0], tile=config.camera_tile,
-                    face_mask=model.face_mask, table_height=model.params.table_height)
+                    face_mask=model.face_mask, table_height=model.params.table_height,
+                    occluders=occluders)
                 ext_out.update(points=pts, count=count, overflow=overflow)
                 if config.mode != "open_loop":  # (open loop indexes its first cloud)
                     # No fixed correspondence between two observations: the held grasp
@@ -226,14 +233,20 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
                 region = contact_sel.lower_half_mask(pts)
             else:
                 region = jnp.ones(pts.shape[0], bool)
-            if config.mode == "no_contact":
-                c = contact_sel.select_without_model(pts, goal, k_cont, num_grippers, region,
-                                                     config.num_samples)
-            else:
+            def choose(_):
+                if config.mode == "no_contact":
+                    return contact_sel.select_without_model(pts, goal, k_cont, num_grippers,
+                                                            region, config.num_samples)
                 selection = contact_sel.SelectionConfig.for_points(pts.shape[0])
-                c = contact_sel.select_contacts(planner.contact_params, planner.contact_config,
-                                                pts, goal, k_cont, num_grippers, region,
-                                                config.num_samples, selection)
+                return contact_sel.select_contacts(planner.contact_params, planner.contact_config,
+                                                   pts, goal, k_cont, num_grippers, region,
+                                                   config.num_samples, selection)
+
+            # Later plans keep the held grasp, so only the first plan's contacts are used:
+            # the ensemble runs there alone (r is the scan index, not batched: a real
+            # branch under vmap too).
+            c = jax.lax.cond(r == 0, choose, lambda _: jax.tree.map(
+                lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(choose, None)), None)
             if arm_mode:
                 # Which arm takes which contact, and the arms' start, at the stage's first
                 # plan only (r is not batched: a real branch under vmap too).

@@ -119,15 +119,14 @@ def _hardware_loop_fn(stage_grippers: tuple[int, ...], lower_half: tuple[bool, .
 
 def hardware_inputs(garments: Sequence, config: LoopConfig, mounts=None):
     """(config, mounts, q_park, camera) for `config.robot` / `config.observe`: the arms
-    beside each garment (`robot.make_arm_setup`; or the given `mounts`, robot.Mount with
+    beside each garment (`robot.outline_mounts`; or the given `mounts`, robot.Mount with
     pos [B, 2, 3], yaw [B, 2]), the top-down D435 with a raster tile
     that covers every triangle of the flat garments 1.5 times (lifted cloth is nearer the
     camera; an overflow is reported in `trace.camera.overflow`)."""
     q_park = camera = None
     if config.robot == "arm":
         from mfjax import robot
-        setup = robot.make_arm_setup([float(np.abs(np.asarray(g.vertices)[:, 0]).max())
-                                      for g in garments], arm=default_arm())
+        setup = robot.make_arm_setup(vertices=[g.vertices for g in garments], arm=default_arm())
         if mounts is not None:
             mounts = jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), mounts)
             if mounts.pos.shape != (len(garments), 2, 3) or mounts.yaw.shape != (len(garments), 2):

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 
 from mfjax.robot.arm import Arm, Mount, frames
@@ -30,6 +31,15 @@ def capsules(arm: Arm, mount: Mount, q: jax.Array):
     """Cloth-collision capsules of the arm at q [6]: (p0 [L, 3], p1 [L, 3], radius [L]),
     table frame, L = len(arm.cloth_geoms) (the links and the palm; not the fingers)."""
     return _geom_capsules(arm, mount, q, arm.cloth_geoms)
+
+
+def camera_capsules(arm: Arm, mount: Mount, q: jax.Array):
+    """Every capsule of the arm at q [6] (links, palm and fingers): what a camera above
+    sees of it. (p0 [L, 3], p1 [L, 3], radius [L]), table frame."""
+    m = arm.mj_model
+    ids = tuple(i for i in range(m.ngeom) if m.geom_type[i] == mujoco.mjtGeom.mjGEOM_CAPSULE
+                and m.geom_bodyid[i] > 0)
+    return _geom_capsules(arm, mount, q, ids)
 
 
 def table_clearance(arm: Arm, mount: Mount, q: jax.Array, table_height: float = 0.0) -> jax.Array:
