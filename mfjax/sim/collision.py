@@ -136,6 +136,64 @@ def _build_lists_fn(cell_capacity: int, neighbour_capacity: int):
   return call
 
 
+def maybe_rebuild_neighbours(need: jax.Array, x: jax.Array, vertex_mask: jax.Array,
+                             exclude_nbr: jax.Array, cutoff: jax.Array, old_nbr: jax.Array,
+                             old_mask: jax.Array, cell_capacity: int, neighbour_capacity: int):
+  """`build_neighbours_slot_major` where `need` is True, else the old lists unchanged.
+
+  Args:
+    need: bool [] (per garment under vmap).
+    x, vertex_mask, exclude_nbr, cutoff, capacities: as `build_neighbours_slot_major`.
+    old_nbr, old_mask: int32 / bool [K, V], the lists kept when `need` is False.
+  Returns:
+    (nbr, nbr_mask, cell_overflow, nbr_overflow, max_cell, max_nbr) as
+    `build_neighbours_slot_major`; without a rebuild the flags are False and the counts 0.
+
+  Unbatched this is a real branch (`lax.cond`). Under `vmap` on the CPU the garments are
+  processed one after another (`lax.map`), each with its own branch, so a garment that
+  has not moved skips its build; on other backends the batch is rebuilt when any garment
+  needs it (one branch for the batch), then each garment keeps its old lists or the new.
+  """
+  return _maybe_build_fn(int(cell_capacity), int(neighbour_capacity))(
+      jnp.asarray(need, bool), jax.lax.stop_gradient(x), vertex_mask, exclude_nbr,
+      jax.lax.stop_gradient(jnp.asarray(cutoff, jnp.float32)), old_nbr, old_mask)
+
+
+@functools.lru_cache(maxsize=None)
+def _maybe_build_fn(cell_capacity: int, neighbour_capacity: int):
+  def build(x, vertex_mask, exclude_nbr, cutoff):
+    return _build_lists_impl(x, vertex_mask, exclude_nbr, cutoff, cell_capacity,
+                             neighbour_capacity)
+
+  def keep(old_nbr, old_mask):
+    zero = jnp.zeros((), jnp.int32)
+    return old_nbr, old_mask, jnp.zeros((), bool), jnp.zeros((), bool), zero, zero
+
+  def one(need, x, vertex_mask, exclude_nbr, cutoff, old_nbr, old_mask):
+    return jax.lax.cond(need, lambda: build(x, vertex_mask, exclude_nbr, cutoff),
+                        lambda: keep(old_nbr, old_mask))
+
+  call = custom_vmap(one)
+
+  @call.def_vmap
+  def _rule(axis_size, in_batched, *args):
+    args = tuple(a if b else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a))
+                 for a, b in zip(args, in_batched))
+    if jax.default_backend() == "cpu":
+      return jax.lax.map(lambda a: one(*a), args), (True,) * 6
+    need, x, vertex_mask, exclude_nbr, cutoff, old_nbr, old_mask = args
+
+    def rebuild_batch():
+      new = jax.vmap(build)(x, vertex_mask, exclude_nbr, cutoff)
+      sel = lambda a, b: jnp.where(need.reshape((-1,) + (1,) * (a.ndim - 1)), a, b)
+      return tuple(sel(a, b) for a, b in zip(new, jax.vmap(keep)(old_nbr, old_mask)))
+
+    out = jax.lax.cond(jnp.any(need), rebuild_batch, lambda: jax.vmap(keep)(old_nbr, old_mask))
+    return out, (True,) * 6
+
+  return call
+
+
 def _build_lists(x, vertex_mask, exclude_nbr, cutoff, cell_capacity, neighbour_capacity):
   return _build_lists_fn(int(cell_capacity), int(neighbour_capacity))(
       x, vertex_mask, exclude_nbr, jnp.asarray(cutoff, jnp.float32))
@@ -184,6 +242,82 @@ def _build_lists_impl(x, vertex_mask, exclude_nbr, cutoff, cell_capacity, neighb
   return nbr, filled & ~excluded, max_cell > m, max_nbr > k, max_cell, max_nbr
 
 
+def _slot_correction(x, disp, w, j, mask, distance, friction):
+  """One slot of `collision_corrections`: (dx [3, V], count [V]) from partners j [V]."""
+  d = x - x[:, j]                                  # [3, V]
+  dist = safe_norm(d, axis=0)
+  pen = distance - dist
+  wsum = w + w[j]
+  active = mask & (pen > 0.0) & (wsum > 0.0)
+  share = jnp.where(active, w / jnp.where(active, wsum, 1.0), 0.0)
+  n = d / dist[None]
+  rel = disp - disp[:, j]
+  rel_t = rel - jnp.sum(rel * n, axis=0, keepdims=True) * n
+  t_len = safe_norm(rel_t, axis=0)
+  frac = jnp.minimum(1.0, friction * jnp.maximum(pen, 0.0) / t_len)
+  dx = (share * pen)[None] * n - (share * frac)[None] * rel_t
+  return dx, (active & (w > 0.0)).astype(x.dtype)
+
+
+def _corrections_all_slots(x, x0, w, nbr, nbr_mask, distance, friction):
+  disp = x - x0
+  dx = jnp.zeros_like(x)
+  count = jnp.zeros_like(w)
+  for k in range(nbr.shape[0]):
+    ddx, dc = _slot_correction(x, disp, w, nbr[k], nbr_mask[k], distance, friction)
+    dx, count = dx + ddx, count + dc
+  return dx, count
+
+
+def _corrections_used_slots(x, x0, w, nbr, nbr_mask, distance, friction, used):
+  """As `_corrections_all_slots`, computing only the slots k with used[k] (a real branch
+  per slot; the others add exactly zero, so the result is bit-identical)."""
+  disp = x - x0
+  dx = jnp.zeros_like(x)
+  count = jnp.zeros_like(w)
+  for k in range(nbr.shape[0]):
+    def add(carry, k=k):
+      ddx, dc = _slot_correction(x, disp, w, nbr[k], nbr_mask[k], distance, friction)
+      return carry[0] + ddx, carry[1] + dc
+    dx, count = jax.lax.cond(used[k], add, lambda carry: carry, (dx, count))
+  return dx, count
+
+
+@custom_vmap
+def _corrections_skipping(x, x0, w, nbr, nbr_mask, distance, friction):
+  return _corrections_used_slots(x, x0, w, nbr, nbr_mask, distance, friction,
+                                 jnp.any(nbr_mask, axis=1))
+
+
+@_corrections_skipping.def_vmap
+def _corrections_skipping_rule(axis_size, in_batched, *args):
+  args = tuple(a if b else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a))
+               for a, b in zip(args, in_batched))
+  if jax.default_backend() == "cpu":
+    # Garment by garment, each skipping the slots it does not use.
+    out = jax.lax.map(lambda a: _corrections_skipping(*a), args)
+  else:
+    # One batch: skip the slots no garment uses.
+    used = jnp.any(args[4], axis=(0, 2))
+    out = jax.vmap(_corrections_used_slots, in_axes=(0,) * 7 + (None,))(*args, used)
+  return out, (True, True)
+
+
+@jax.custom_jvp
+def _corrections_fast(x, x0, w, nbr, nbr_mask, distance, friction):
+  return _corrections_skipping(x, x0, w, nbr, nbr_mask, distance, friction)
+
+
+@_corrections_fast.defjvp
+def _corrections_fast_jvp(primals, tangents):
+  # The slot skipping is a pure speed-up of the same function: differentiate the plain
+  # all-slot version (custom_vmap itself has no reverse-mode rule).
+  x, x0, w, nbr, nbr_mask, distance, friction = primals
+  tx, tx0, tw, _, _, tdist, tfric = tangents
+  return jax.jvp(lambda a, b, c, d, e: _corrections_all_slots(a, b, c, nbr, nbr_mask, d, e),
+                 (x, x0, w, distance, friction), (tx, tx0, tw, tdist, tfric))
+
+
 def collision_corrections(x: jax.Array, x0: jax.Array, w: jax.Array, nbr: jax.Array,
                           nbr_mask: jax.Array, distance: jax.Array,
                           friction: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -198,27 +332,16 @@ def collision_corrections(x: jax.Array, x0: jax.Array, w: jax.Array, nbr: jax.Ar
     distance: collision distance; friction: Coulomb coefficient between layers.
   Returns:
     (dx float32 [3, V], count float32 [V] active contacts).
+
+  The lists are compacted (a vertex's partners fill its first slots), and most vertices
+  of a garment have a few partners while K is sized for the layers of a fold, so slots
+  that no vertex uses are skipped by a real branch: per garment on the CPU (under `vmap`
+  the garments run one after another), per batch elsewhere. The result is bit-identical
+  to summing every slot; derivatives are those of the all-slot sum.
   """
-  disp = x - x0
-  free = w > 0.0
-  dx = jnp.zeros_like(x)
-  count = jnp.zeros_like(w)
-  for k in range(nbr.shape[0]):
-    j = nbr[k]
-    d = x - x[:, j]                                # [3, V]
-    dist = safe_norm(d, axis=0)
-    pen = distance - dist
-    wsum = w + w[j]
-    active = nbr_mask[k] & (pen > 0.0) & (wsum > 0.0)
-    share = jnp.where(active, w / jnp.where(active, wsum, 1.0), 0.0)
-    n = d / dist[None]
-    rel = disp - disp[:, j]
-    rel_t = rel - jnp.sum(rel * n, axis=0, keepdims=True) * n
-    t_len = safe_norm(rel_t, axis=0)
-    frac = jnp.minimum(1.0, friction * jnp.maximum(pen, 0.0) / t_len)
-    dx = dx + (share * pen)[None] * n - (share * frac)[None] * rel_t
-    count = count + (active & free).astype(x.dtype)
-  return dx, count
+  distance = jnp.asarray(distance, x.dtype)
+  friction = jnp.asarray(friction, x.dtype)
+  return _corrections_fast(x, x0, w, nbr, nbr_mask, distance, friction)
 
 
 def separate(model, x: jax.Array, iterations: int = 30) -> jax.Array:

@@ -53,6 +53,12 @@ class ClothState:
     max_cell_occupancy: int32 [], largest hash-bucket occupancy seen (collision buffer use).
     max_neighbours: int32 [], largest candidate count of a vertex seen.
     time: float32 [] simulated seconds.
+    collision_nbr: int32 [K, V], the self-collision neighbour list (slot-major; K =
+      model.neighbour_capacity), kept between steps and rebuilt only when the vertices
+      have moved enough to need it (see `sim.step`).
+    collision_mask: bool [K, V], its valid slots.
+    collision_ref: float32 [V, 3], the positions it was built at.
+    collision_valid: bool [], False until the first build.
   """
 
   positions: jax.Array
@@ -67,6 +73,10 @@ class ClothState:
   max_cell_occupancy: jax.Array
   max_neighbours: jax.Array
   time: jax.Array
+  collision_nbr: jax.Array
+  collision_mask: jax.Array
+  collision_ref: jax.Array
+  collision_valid: jax.Array
 
 
 def init(model, positions=None, velocities=None, num_grippers: int = NUM_GRIPPERS,
@@ -106,7 +116,19 @@ def init(model, positions=None, velocities=None, num_grippers: int = NUM_GRIPPER
       gripper_pos=jnp.zeros((num_grippers, 3), jnp.float32),
       gripper_on=jnp.zeros((num_grippers,), bool),
       error_bits=jnp.zeros((), jnp.int32), max_cell_occupancy=jnp.zeros((), jnp.int32),
-      max_neighbours=jnp.zeros((), jnp.int32), time=jnp.zeros((), jnp.float32))
+      max_neighbours=jnp.zeros((), jnp.int32), time=jnp.zeros((), jnp.float32),
+      **empty_neighbours(model, x))
+
+
+def empty_neighbours(model, positions) -> dict:
+  """The state's neighbour-list fields before a first build (the list is marked invalid,
+  so the next `step` with self-collision builds it)."""
+  cap = positions.shape[-2]
+  k = int(model.neighbour_capacity)
+  return dict(collision_nbr=jnp.broadcast_to(jnp.arange(cap, dtype=jnp.int32), (k, cap)),
+              collision_mask=jnp.zeros((k, cap), bool),
+              collision_ref=jnp.asarray(positions, jnp.float32),
+              collision_valid=jnp.zeros((), bool))
 
 
 def check_overflow(state: ClothState) -> np.ndarray:

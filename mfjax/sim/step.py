@@ -6,7 +6,8 @@ held vertices on their grippers, then `iterations` times: stretch + bending (Jac
 stretch by `gauss_seidel_sweeps` edge-coloured Gauss-Seidel sweeps, then bending),
 self-collision (Jacobi, with layer friction), table (projection + Coulomb friction); the
 velocity is the position change over h, then damped. The self-collision neighbour list is
-rebuilt every `collision_every` substeps.
+checked every `collision_every` substeps and rebuilt only when the vertices moved enough to
+need it (the list is kept in the state between steps).
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import jax.numpy as jnp
 
 from mfjax.sim import collision, grasp, stretch, table, tether
 from mfjax.sim.state import (CELL_OVERFLOW, NEIGHBOUR_OVERFLOW, NONFINITE, SKIN_EXCEEDED,
-                             ClothState, Control)
+                             ClothState, Control, empty_neighbours)
 
 
 def _solve(model, lists, x, x0, w, nbr, nbr_mask, tdist, tanchor, h, self_collision):
@@ -53,6 +54,14 @@ def _solve(model, lists, x, x0, w, nbr, nbr_mask, tdist, tanchor, h, self_collis
         x = x + dxc
       x = table.table_contact(x, x0, w, p.table_height, p.friction_static, p.friction_kinetic)
   return x
+
+
+def conform_neighbours(model, state: ClothState) -> ClothState:
+  """The state with a fresh (invalid) neighbour list if its list does not have the model's
+  neighbour capacity (after a reallocation on overflow); else the state itself."""
+  if state.collision_nbr.shape[-2] == model.neighbour_capacity:
+    return state
+  return state.replace(**empty_neighbours(model, state.positions))
 
 
 def step(model, state: ClothState, control: Control, self_collision: bool = True) -> ClothState:
@@ -92,6 +101,15 @@ def step(model, state: ClothState, control: Control, self_collision: bool = True
   lists = (model.edge_nbr.T, model.edge_rest.T, model.edge_mask.T, model.bend_nbr.T,
            model.bend_rest.T, model.bend_mask.T)
 
+  skin_half = 0.5 * p.collision_skin
+  chunk_time = every * h
+
+  def relative(d):
+    """Per-vertex squared norm of d [3, V] minus its mean over the real vertices."""
+    d = d * vmask
+    mean = jnp.sum(d, axis=1, keepdims=True) / num_real
+    return jnp.sum((d - mean) ** 2, axis=0) * model.vertex_mask
+
   # Inside the substeps positions and velocities are structure-of-arrays [3, V].
   def substep(carry, s):
     x, v, bits, nbr, nbr_mask, x_built = carry
@@ -108,38 +126,47 @@ def step(model, state: ClothState, control: Control, self_collision: bool = True
     bits = bits | jnp.where(bad, NONFINITE, 0)
     if self_collision:
       # Pair distances change only through relative motion: discount the mean translation.
-      disp = (xn - x_built) * vmask
-      mean = jnp.sum(disp, axis=1, keepdims=True) / num_real
-      moved = jnp.max(jnp.sum((disp - mean) ** 2, axis=0) * model.vertex_mask)
-      bits = bits | jnp.where(moved > (0.5 * p.collision_skin) ** 2, SKIN_EXCEEDED, 0)
+      moved = jnp.max(relative(xn - x_built))
+      bits = bits | jnp.where(moved > skin_half ** 2, SKIN_EXCEEDED, 0)
     return (xn, v, bits, nbr, nbr_mask, x_built), None
 
   def chunk(carry, c):
-    x, v, bits, max_cell, max_nbr = carry
-    num = x.shape[1]
+    x, v, bits, max_cell, max_nbr, nbr, nbr_mask, x_built, valid = carry
     if self_collision:
-      nbr, nbr_mask, cov, nov, mc, mn = collision.build_neighbours_slot_major(
-          x, model.vertex_mask, exclude_t, cutoff, model.cell_capacity,
+      # Rebuild the list only when a vertex could otherwise move more than skin / 2
+      # (relative to the mean) before the next chance to rebuild: its displacement since
+      # the last build plus 1.5 x the fastest relative speed over one chunk. The list
+      # holds every pair within collision_distance + skin, so a kept list gives the same
+      # contacts as a fresh one; a miss is still reported by the skin bit above.
+      ahead = 1.5 * chunk_time * jnp.sqrt(jnp.max(relative(v)))
+      need = ~valid | (jnp.sqrt(jnp.max(relative(x - x_built))) + ahead > skin_half)
+      nbr, nbr_mask, cov, nov, mc, mn = collision.maybe_rebuild_neighbours(
+          need, x, model.vertex_mask, exclude_t, cutoff, nbr, nbr_mask, model.cell_capacity,
           model.neighbour_capacity)
+      x_built = jnp.where(need, x, x_built)
+      valid = jnp.ones((), bool)
       bits = bits | jnp.where(cov, CELL_OVERFLOW, 0) | jnp.where(nov, NEIGHBOUR_OVERFLOW, 0)
       max_cell = jnp.maximum(max_cell, mc)
       max_nbr = jnp.maximum(max_nbr, mn)
-    else:
-      nbr = jnp.zeros((1, num), jnp.int32)
-      nbr_mask = jnp.zeros((1, num), bool)
     (x, v, bits, *_), _ = jax.lax.scan(
-        substep, (x, v, bits, nbr, nbr_mask, x), c * every + jnp.arange(every))
-    return (x, v, bits, max_cell, max_nbr), None
+        substep, (x, v, bits, nbr, nbr_mask, x_built), c * every + jnp.arange(every))
+    return (x, v, bits, max_cell, max_nbr, nbr, nbr_mask, x_built, valid), None
 
+  state = conform_neighbours(model, state)
+  nbr, nbr_mask, x_built, valid = (state.collision_nbr, state.collision_mask,
+                                   state.collision_ref.T, state.collision_valid)
   init = (state.positions.T, state.velocities.T, state.error_bits, state.max_cell_occupancy,
-          state.max_neighbours)
-  (x, v, bits, max_cell, max_nbr), _ = jax.lax.scan(chunk, init, jnp.arange(n // every))
+          state.max_neighbours, nbr, nbr_mask, x_built, valid)
+  (x, v, bits, max_cell, max_nbr, nbr, nbr_mask, x_built, valid), _ = jax.lax.scan(
+      chunk, init, jnp.arange(n // every))
   x, v = x.T, v.T
   return state.replace(
       positions=x, velocities=v, grasp_owner=owner, grasp_offset=offset,
       tether_dist=tdist, tether_anchor=tanchor,
       gripper_pos=end_pos, gripper_on=control.gripper_on.astype(bool), error_bits=bits,
-      max_cell_occupancy=max_cell, max_neighbours=max_nbr, time=state.time + p.dt)
+      max_cell_occupancy=max_cell, max_neighbours=max_nbr, time=state.time + p.dt,
+      collision_nbr=nbr, collision_mask=nbr_mask, collision_ref=x_built.T,
+      collision_valid=valid)
 
 
 def rollout(model, state: ClothState, controls: Control, record_every: int = 1,
@@ -158,6 +185,8 @@ def rollout(model, state: ClothState, controls: Control, record_every: int = 1,
     raise ValueError(f"rollout: {t} steps not divisible by record_every={record_every}")
   chunks = jax.tree.map(lambda a: a.reshape((t // record_every, record_every) + a.shape[1:]),
                         controls)
+
+  state = conform_neighbours(model, state)
 
   def one(s, c):
     return step(model, s, c, self_collision), None
