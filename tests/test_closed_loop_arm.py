@@ -42,6 +42,20 @@ def arm_run(planner, garments, stages):
     return episode.run_closed_loop(planner, garments, stages, seed=0, config=ARM)
 
 
+def _init_batch(model):
+    from mfjax.folding.program import SEPARATE_ITERATIONS
+    return sim.init(model, separate_iterations=SEPARATE_ITERATIONS)
+
+
+_init_batch = jax.jit(jax.vmap(_init_batch))  # one compilation for the tests below
+
+
+def _initial(garments):
+    """(model, state) of the garments as `episode.run_closed_loop` starts them."""
+    model, _ = sim.build_batch(list(garments), sim.SimParams())
+    return model, _init_batch(model)
+
+
 def _tips(arm, mounts_b, q):
     """Fingertips [T, 2, 3] of q [T, 2, 6] for one garment's mounts (pos [2, 3])."""
     m = robot.Mount(pos=jnp.asarray(mounts_b.pos), yaw=jnp.asarray(mounts_b.yaw))
@@ -106,9 +120,7 @@ def test_cloth_stays_out_of_the_links(arm_run, garments):
 
 def test_batch_does_not_mix_garments(planner, garments, stages, arm_run):
     # The same compiled batch with the garments swapped (keys and mounts follow them).
-    model, _ = sim.build_batch(list(garments[::-1]), sim.SimParams())
-    from mfjax.folding.program import SEPARATE_ITERATIONS
-    state = jax.jit(jax.vmap(lambda m: sim.init(m, separate_iterations=SEPARATE_ITERATIONS)))(model)
+    model, state = _initial(garments[::-1])
     ids = np.stack([episode.observation_ids(g.num_vertices, N, i) for i, g in enumerate(garments)])[::-1]
     keys = jnp.stack([jax.random.fold_in(jax.random.PRNGKey(0), i) for i in range(2)])[::-1]
     config, mounts, q_park, camera = episode.hardware_inputs(garments[::-1], ARM)
@@ -166,11 +178,10 @@ def test_camera_loop_sees_the_top_surface(arm_run, garments):
     cam = arm_run["trace"].camera
     assert cam.points.shape == (len(garments), 1, ARM.max_replans, N, 3)
     assert not cam.overflow.any() and (cam.count > 1000).all()
-    from mfjax.folding.program import SEPARATE_ITERATIONS
+    _, state = _initial(garments)
     for b, g in enumerate(garments):
         # The first observation: the initial (layer-separated) flat garment from above.
-        model = sim.build_model(np.asarray(g.vertices), np.asarray(g.faces), sim.SimParams())
-        x0 = np.asarray(sim.init(model, separate_iterations=SEPARATE_ITERATIONS).positions)
+        x0 = np.asarray(state.positions[b, : g.num_vertices])
         layer = np.asarray(g.layer)
         z_front, z_back = x0[layer == 1, 2].mean(), x0[layer == 0, 2].mean()
         assert z_front > z_back + 0.005
