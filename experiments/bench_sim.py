@@ -58,6 +58,10 @@ def bench_ours(batch: int, steps: int, self_collision: bool, use_garments: bool,
   v = int(np.max(np.asarray(model.num_vertices)))
   sim_s = steps * float(params.dt)
   bits = np.bitwise_or.reduce(np.asarray(s.error_bits))
+  # Neighbour-list builds per step (the list is rebuilt only when the vertices moved
+  # enough; at most substeps / collision_every) and the neighbour slots in use at the end.
+  builds = float(np.mean(np.asarray(s.neighbour_builds) - np.asarray(state.neighbour_builds)))
+  slots = int(np.max(np.sum(np.any(np.asarray(s.collision_mask), axis=-1), axis=-1)))
   return dict(
       sim="mfjax-xpbd", device=jax.devices()[0].device_kind, batch=batch, vertices=v,
       substeps=params.substeps, iterations=params.iterations, self_collision=self_collision,
@@ -65,6 +69,10 @@ def bench_ours(batch: int, steps: int, self_collision: bool, use_garments: bool,
       compile_s=round(compile_s, 2), wall_s=round(wall, 3), steps=steps,
       sim_s_per_wall_s_per_garment=round(sim_s / wall, 4),
       vertex_substeps_per_s=float(f"{batch * v * steps * params.substeps / wall:.4g}"),
+      neighbour_builds_per_step=round(builds / steps, 3) if self_collision else None,
+      max_builds_per_step=params.substeps // params.collision_every,
+      neighbour_slots_used=slots if self_collision else None,
+      neighbour_capacity=int(model.neighbour_capacity),
       error_bits=sim.describe_errors(int(bits)))
 
 

@@ -68,7 +68,21 @@ def test_two_layer_drop_stays_two_layers():
   v, f, layer = sim.two_layer_cloth(nx, ny, 0.02, gap=0.004)
   m = sim.build_model(v, f)
   s = sim.init(m, v + np.array([0, 0, 0.05], np.float32), separate_iterations=30)
-  s, _ = jax.jit(sim.rollout)(m, s, _idle(40))
+  run = jax.jit(sim.rollout)
+  builds = []
+  for _ in range(4):                                  # 40 steps, checked every 10
+    s, _ = run(m, s, _idle(10))
+    builds.append(int(s.neighbour_builds))
+    # The kept neighbour list holds every pair in contact (brute force), though it is
+    # rebuilt only when needed.
+    xs = np.asarray(s.positions)
+    want = _brute_pairs(xs, float(m.params.collision_distance), np.asarray(m.exclude_nbr))
+    nbr, mask = np.asarray(s.collision_nbr), np.asarray(s.collision_mask)
+    got = {(i, int(nbr[k, i])) for k, i in zip(*np.nonzero(mask))}
+    assert want <= got
+  per_step = m.params.substeps // m.params.collision_every
+  assert 0 < builds[0] < 10 * per_step          # falling: fewer builds than the schedule
+  assert builds[-1] - builds[-2] < 5            # settled: (almost) no rebuilds
   x = np.asarray(s.positions)
   top = np.nonzero(layer == 1)[0]
   # bottom twin of top vertex k: the same (x, y) in the other layer.
@@ -107,6 +121,23 @@ def test_hash_pairs_equal_brute_force():
   want = _brute_pairs(x, cutoff, np.asarray(m.exclude_nbr))
   assert len(want) > 50
   assert got == want
+  # The contact pass skips unused slots: the same sum as over all K slots (up to float
+  # rounding of a differently fused computation), in a batch too, with the same gradient.
+  x0 = jnp.asarray(v.T)
+  args = (jnp.asarray(x.T), x0, m.inv_mass, nbr.T, mask.T, 0.012, 0.4)
+  assert int(np.sum(np.any(np.asarray(mask), axis=0))) < m.neighbour_capacity
+  for a, b in zip(collision.collision_corrections(*args), collision._corrections_all_slots(*args)):
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-9)
+  batched = (jnp.stack([args[0], args[0][::-1]]),) + args[1:3] + (jnp.stack([args[3]] * 2),
+                                                               jnp.stack([args[4]] * 2))
+  fast = jax.vmap(collision.collision_corrections, in_axes=(0, None, None, 0, 0, None, None))
+  full = jax.vmap(collision._corrections_all_slots, in_axes=(0, None, None, 0, 0, None, None))
+  for a, b in zip(fast(*batched, 0.012, 0.4), full(*batched, 0.012, 0.4)):
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-9)
+  loss = lambda f: lambda y: jnp.sum(f(y, *args[1:])[0] ** 2)
+  np.testing.assert_allclose(np.asarray(jax.grad(loss(collision.collision_corrections))(args[0])),
+                             np.asarray(jax.grad(loss(collision._corrections_all_slots))(args[0])),
+                             atol=1e-9)
 
 
 def test_tiny_capacity_sets_overflow_bits():

@@ -271,7 +271,7 @@ def _corrections_all_slots(x, x0, w, nbr, nbr_mask, distance, friction):
 
 def _corrections_used_slots(x, x0, w, nbr, nbr_mask, distance, friction, used):
   """As `_corrections_all_slots`, computing only the slots k with used[k] (a real branch
-  per slot; the others add exactly zero, so the result is bit-identical)."""
+  per slot; the skipped slots would add exactly zero)."""
   disp = x - x0
   dx = jnp.zeros_like(x)
   count = jnp.zeros_like(w)
@@ -336,8 +336,9 @@ def collision_corrections(x: jax.Array, x0: jax.Array, w: jax.Array, nbr: jax.Ar
   The lists are compacted (a vertex's partners fill its first slots), and most vertices
   of a garment have a few partners while K is sized for the layers of a fold, so slots
   that no vertex uses are skipped by a real branch: per garment on the CPU (under `vmap`
-  the garments run one after another), per batch elsewhere. The result is bit-identical
-  to summing every slot; derivatives are those of the all-slot sum.
+  the garments run one after another), per batch elsewhere. The result is the all-slot
+  sum (up to float rounding: the slots are fused differently); derivatives are those of
+  the all-slot sum.
   """
   distance = jnp.asarray(distance, x.dtype)
   friction = jnp.asarray(friction, x.dtype)

@@ -59,6 +59,8 @@ class ClothState:
     collision_mask: bool [K, V], its valid slots.
     collision_ref: float32 [V, 3], the positions it was built at.
     collision_valid: bool [], False until the first build.
+    neighbour_builds: int32 [], neighbour-list builds since `init` (a diagnostic: at most
+      substeps / collision_every per step).
   """
 
   positions: jax.Array
@@ -77,6 +79,7 @@ class ClothState:
   collision_mask: jax.Array
   collision_ref: jax.Array
   collision_valid: jax.Array
+  neighbour_builds: jax.Array
 
 
 def init(model, positions=None, velocities=None, num_grippers: int = NUM_GRIPPERS,
@@ -117,7 +120,7 @@ def init(model, positions=None, velocities=None, num_grippers: int = NUM_GRIPPER
       gripper_on=jnp.zeros((num_grippers,), bool),
       error_bits=jnp.zeros((), jnp.int32), max_cell_occupancy=jnp.zeros((), jnp.int32),
       max_neighbours=jnp.zeros((), jnp.int32), time=jnp.zeros((), jnp.float32),
-      **empty_neighbours(model, x))
+      neighbour_builds=jnp.zeros((), jnp.int32), **empty_neighbours(model, x))
 
 
 def empty_neighbours(model, positions) -> dict:

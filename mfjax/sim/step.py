@@ -131,7 +131,7 @@ def step(model, state: ClothState, control: Control, self_collision: bool = True
     return (xn, v, bits, nbr, nbr_mask, x_built), None
 
   def chunk(carry, c):
-    x, v, bits, max_cell, max_nbr, nbr, nbr_mask, x_built, valid = carry
+    x, v, bits, max_cell, max_nbr, nbr, nbr_mask, x_built, valid, builds = carry
     if self_collision:
       # Rebuild the list only when a vertex could otherwise move more than skin / 2
       # (relative to the mean) before the next chance to rebuild: its displacement since
@@ -145,19 +145,20 @@ def step(model, state: ClothState, control: Control, self_collision: bool = True
           model.neighbour_capacity)
       x_built = jnp.where(need, x, x_built)
       valid = jnp.ones((), bool)
+      builds = builds + need.astype(jnp.int32)
       bits = bits | jnp.where(cov, CELL_OVERFLOW, 0) | jnp.where(nov, NEIGHBOUR_OVERFLOW, 0)
       max_cell = jnp.maximum(max_cell, mc)
       max_nbr = jnp.maximum(max_nbr, mn)
     (x, v, bits, *_), _ = jax.lax.scan(
         substep, (x, v, bits, nbr, nbr_mask, x_built), c * every + jnp.arange(every))
-    return (x, v, bits, max_cell, max_nbr, nbr, nbr_mask, x_built, valid), None
+    return (x, v, bits, max_cell, max_nbr, nbr, nbr_mask, x_built, valid, builds), None
 
   state = conform_neighbours(model, state)
   nbr, nbr_mask, x_built, valid = (state.collision_nbr, state.collision_mask,
                                    state.collision_ref.T, state.collision_valid)
   init = (state.positions.T, state.velocities.T, state.error_bits, state.max_cell_occupancy,
-          state.max_neighbours, nbr, nbr_mask, x_built, valid)
-  (x, v, bits, max_cell, max_nbr, nbr, nbr_mask, x_built, valid), _ = jax.lax.scan(
+          state.max_neighbours, nbr, nbr_mask, x_built, valid, state.neighbour_builds)
+  (x, v, bits, max_cell, max_nbr, nbr, nbr_mask, x_built, valid, builds), _ = jax.lax.scan(
       chunk, init, jnp.arange(n // every))
   x, v = x.T, v.T
   return state.replace(
@@ -166,7 +167,7 @@ def step(model, state: ClothState, control: Control, self_collision: bool = True
       gripper_pos=end_pos, gripper_on=control.gripper_on.astype(bool), error_bits=bits,
       max_cell_occupancy=max_cell, max_neighbours=max_nbr, time=state.time + p.dt,
       collision_nbr=nbr, collision_mask=nbr_mask, collision_ref=x_built.T,
-      collision_valid=valid)
+      collision_valid=valid, neighbour_builds=builds)
 
 
 def rollout(model, state: ClothState, controls: Control, record_every: int = 1,
