@@ -114,5 +114,11 @@ def test_hanging_from_one_shoulder_strain(tshirt, solver):
   print(solver, "strain mean %.4f p99 %.4f max %.4f" % (
       strain.mean(), np.percentile(strain, 99), strain.max()))
   # The bound (Gauss-Seidel, measured: mean 0.05 %, p99 0.8 %, max 2.5 %). The
-  # Jacobi default measures mean 0.4 %, p99 4.6 %, max 10.5 % (add "jacobi" above to see).
+  # Jacobi default measures mean 0.4 %, p99 4.6 %, max 10.5 % (add "jacobi" above to see):
+  # its worst edges are the neckline chain (front and back), whose vertices all sit at
+  # their tether limit (r = d) - the geodesics to the far shoulder wrap around the neck
+  # hole, so that chain carries the far side's weight sideways, which the radial tethers
+  # cannot take, and one averaged Jacobi pass per substep leaves ~c N g h^2 / L of strain.
+  # Neither over-relaxation (1.8: 6.6 %), 2 iterations (8.9 %) nor 30 substeps (5.1 %)
+  # reach 3 %; still 7.3 % after 5 s of hanging (quasi-static).
   assert strain.max() <= 0.03

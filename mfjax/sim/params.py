@@ -26,8 +26,10 @@ class SimParams:
     substeps: XPBD substeps per step (static). Small steps (Macklin et al. 2019): many
       substeps with one iteration each converge better than few substeps with many.
     iterations: constraint iterations per substep (static).
-    collision_every: substeps between two rebuilds of the self-collision neighbour list
-      (static); `substeps` must be divisible by it.
+    collision_every: substeps between two checks of the self-collision neighbour list
+      (static); `substeps` must be divisible by it. The list is kept in the state and
+      rebuilt at a check only when a vertex could otherwise move more than skin / 2
+      (relative to the garment's mean motion) before the next check.
     tether_iterations: geodesic-distance sweeps per step for the tethers of held vertices
       (static; 0 disables tethers). A sweep advances the distance front by about one edge.
     contact_passes: alternating self-collision / table passes per iteration (static).
@@ -52,9 +54,9 @@ class SimParams:
     collision_distance: self-collision thickness, m: non-excluded vertex pairs are kept at
       least this far apart. Keep it at 0.6-1.0 x the rest edge length so a vertex cannot
       slip between the three vertices of a triangle.
-    collision_skin: extra radius of the neighbour search, m: the list built every
-      `collision_every` substeps holds all pairs within collision_distance + skin, valid
-      while no vertex moves more than skin / 2 (else the skin error bit is set).
+    collision_skin: extra radius of the neighbour search, m: the list holds all pairs
+      within collision_distance + skin, valid while no vertex moves more than skin / 2
+      since it was built (else the skin error bit is set).
     self_friction: Coulomb coefficient between touching cloth layers (static = kinetic).
     grasp_radius: a gripper turning on grabs the free vertices within this distance, m.
   """
