@@ -5,6 +5,8 @@ to point cloud.
   depth, mask, overflow = perception.render_depth(cam, vertices, faces)   # JAX
   points, count, overflow = perception.observe(cam, vertices, faces, key)  # [2048, 3]
   points = perception.from_rgbd(depth_u16, mask, intrinsics, cam_to_table)  # host
+  arm_depth = perception.render_capsules(cam, p0, p1, radius)   # links in view (observe occluders=)
+  seen = perception.visible_points(cam, points)   # bool [N]: the camera's view of a point cloud
 """
 
 from mfjax.perception.camera import Camera, backproject, d435, pixel_rays, project, to_camera, top_down_pose
