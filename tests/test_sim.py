@@ -289,28 +289,37 @@ def test_coloured_sweep_matches_sequential_numpy_projection():
   alpha = 1e-3
   nbr, rest, mask = (np.asarray(a) for a in (m.colour_nbr, m.colour_rest, m.colour_mask))
   lam0 = rng.uniform(0, 1e-3, rest.shape).astype(np.float32)
-  got, lam = jax.jit(coloured_sweep)(jnp.asarray(x.T), jnp.asarray(w), m.colour_nbr,
-                                     m.colour_rest, m.colour_mask, alpha, jnp.asarray(lam0))
-  # Reference: project the edges one at a time, colour by colour (XPBD, Macklin 2016).
-  xr = x.astype(np.float64).copy()
-  lr = lam0.astype(np.float64).copy()
-  for c in range(nbr.shape[0]):
-    done = set()
-    for i in range(len(v)):
-      j = int(nbr[c, i])
-      if not mask[c, i] or (j, i) in done:
-        continue
-      done.add((i, j))
-      d = xr[j] - xr[i]
-      dist = np.linalg.norm(d)
-      if w[i] + w[j] == 0:
-        continue
-      dl = (dist - rest[c, i] - alpha * lr[c, i]) / (w[i] + w[j] + alpha)
-      lr[c, i] += dl
-      lr[c, j] += dl
-      xr[i] += w[i] * dl * d / dist
-      xr[j] -= w[j] * dl * d / dist
-  np.testing.assert_allclose(np.asarray(got).T, xr, atol=1e-6)
-  np.testing.assert_allclose(np.asarray(lam), lr, rtol=1e-4, atol=1e-9)
+  for comp in (0.0, 2e4):     # compression as stiff as tension; soft (~ w, PBD-style)
+    got, lam = jax.jit(coloured_sweep)(jnp.asarray(x.T), jnp.asarray(w), m.colour_nbr,
+                                       m.colour_rest, m.colour_mask, alpha, jnp.asarray(lam0),
+                                       comp)
+    # Reference: project the edges one at a time, colour by colour (XPBD, Macklin 2016);
+    # a compressed edge with its own compliance and no multiplier term.
+    xr = x.astype(np.float64).copy()
+    lr = lam0.astype(np.float64).copy()
+    compressed = 0
+    for c in range(nbr.shape[0]):
+      done = set()
+      for i in range(len(v)):
+        j = int(nbr[c, i])
+        if not mask[c, i] or (j, i) in done:
+          continue
+        done.add((i, j))
+        d = xr[j] - xr[i]
+        dist = np.linalg.norm(d)
+        if w[i] + w[j] == 0:
+          continue
+        compressed += dist < rest[c, i]
+        if dist < rest[c, i] and comp > 0:
+          dl = (dist - rest[c, i]) / (w[i] + w[j] + alpha + comp)
+        else:
+          dl = (dist - rest[c, i] - alpha * lr[c, i]) / (w[i] + w[j] + alpha)
+        lr[c, i] += dl
+        lr[c, j] += dl
+        xr[i] += w[i] * dl * d / dist
+        xr[j] -= w[j] * dl * d / dist
+    assert compressed > 10
+    np.testing.assert_allclose(np.asarray(got).T, xr, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(lam), lr, rtol=1e-4, atol=1e-9)
   with pytest.raises(ValueError, match="stretch_solver"):
     sim.SimParams(stretch_solver="sor").validate()

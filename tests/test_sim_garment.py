@@ -44,15 +44,10 @@ def tshirt():
   return g, model, run, state0, params
 
 
-@pytest.mark.parametrize("solver", [
-    "jacobi",
-    # The opt-in Gauss-Seidel solver hits the speed clamp (NONFINITE) in this fold for 2 of
-    # 3 perturbations of the start by 1e-6 m (measured on the session-2 code too): it
-    # passed by luck of rounding. Kept as a non-strict xfail until that is fixed.
-    pytest.param("gauss_seidel", marks=pytest.mark.xfail(
-        reason="Gauss-Seidel sleeve fold is sensitive to rounding (speed-clamp hits)",
-        strict=False)),
-])
+# Gauss-Seidel with its defaults (2 sweeps, compression_compliance 0.2). With
+# compression as stiff as tension (0) it hit the speed clamp in this fold on 4 of 4
+# perturbations of the start by 1e-6 m; now 0 of 4.
+@pytest.mark.parametrize("solver", ["jacobi", "gauss_seidel"])
 def test_sleeve_fold_ends_on_top_of_torso(tshirt, solver):
   from experiments.sim_fold_demo import sleeve_fold_controls
   g, model, run, state0, params = tshirt
@@ -76,13 +71,13 @@ def test_sleeve_fold_ends_on_top_of_torso(tshirt, solver):
   # Contacts are vertex-vertex, so a vertex may sag into a torso triangle's interior; a
   # pass-through would put it a collision distance (2 cm) below. Measured deepest sag:
   # Jacobi 0.2-1.1 mm (varies with float rounding: tiny perturbations of the start),
-  # Gauss-Seidel -10 mm (every moved vertex >= 1 cm above the torso surface).
+  # Gauss-Seidel -6 mm (every moved vertex >= 6 mm above the torso surface).
   tol = 2e-3 if solver == "jacobi" else 0.0
   penetrating = over & (x[moved, 2] < z_torso - tol)
   assert int(penetrating.sum()) == 0
   # Released and settled: flat on the table, no vertex below it.
   # (The fold is 4 layers >= a collision distance apart, plus the crease: measured max z
-  # 8.07 cm with Gauss-Seidel, whose stiffer crease stands higher; under 8 cm with Jacobi.)
+  # 7.1 cm with Gauss-Seidel, whose stiffer crease stands higher; 5.3 cm with Jacobi.)
   assert x[:, 2].min() >= 0.0 and x[:, 2].max() < 5 * float(params.collision_distance)
   speed = np.linalg.norm(np.asarray(s.velocities)[: g.num_vertices], axis=1)
   assert speed.mean() < 0.03 and speed.max() < 0.6
@@ -113,8 +108,9 @@ def test_hanging_from_one_shoulder_strain(tshirt, solver):
                                       model.rest_positions))[np.asarray(model.edge_list_mask)]
   print(solver, "strain mean %.4f p99 %.4f max %.4f" % (
       strain.mean(), np.percentile(strain, 99), strain.max()))
-  # The bound (Gauss-Seidel, measured: mean 0.05 %, p99 0.8 %, max 2.5 %). The
-  # Jacobi default measures mean 0.4 %, p99 4.6 %, max 10.5 % (add "jacobi" above to see):
+  # The bound. Gauss-Seidel, 2 sweeps with soft compression (its defaults),
+  # measured: p99 0.9 %, max 2.4 % (4 sweeps with stiff compression: max 2.5 %; 2 sweeps
+  # with stiff compression: 4.5 %). The Jacobi default measures mean 0.4 %, p99 4.6 %, max 10.5 % (add "jacobi" above to see):
   # its worst edges are the neckline chain (front and back), whose vertices all sit at
   # their tether limit (r = d) - the geodesics to the far shoulder wrap around the neck
   # hole, so that chain carries the far side's weight sideways, which the radial tethers

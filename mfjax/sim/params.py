@@ -35,13 +35,19 @@ class SimParams:
     contact_passes: alternating self-collision / table passes per iteration (static).
     stretch_solver: "jacobi" (averaged Jacobi over each vertex's incident edges, the
       default) or "gauss_seidel" (edge-coloured Gauss-Seidel sweeps; max edge strain of a
-      hanging T-shirt ~2.5 % instead of ~10 %, see tests/test_sim_garment.py) (static).
+      hanging T-shirt ~2.4 % instead of ~10 %, see tests/test_sim_garment.py) (static).
     gauss_seidel_sweeps: coloured sweeps of the stretch constraints per iteration when
       stretch_solver is "gauss_seidel" (static; bending stays one Jacobi pass).
     gravity: float32 [3], m/s^2.
     density: kg/m^2 of one cloth layer (cotton about 0.15-0.2).
     stretch_compliance: XPBD compliance of the edge (stretch and shear) constraints, m/N.
       0 is inextensible up to the solver's convergence.
+    compression_compliance: compliance of compressed edges in the Gauss-Seidel solver,
+      m/N (PBD-style, see `stretch.coloured_sweep`): cloth buckles below the mesh's
+      resolution instead of resisting compression, and a soft compression keeps the stiff
+      tension of Gauss-Seidel from standing folds up or popping (0: as stiff as tension;
+      then 4 sweeps hang at 2.5 % but folds hit the speed clamp, see
+      tests/test_sim_garment.py). Unused by the Jacobi solver.
     bend_compliance: XPBD compliance of the bending constraints (a distance constraint
       between the two vertices opposite a shared edge), m/N. Larger is softer.
     relaxation: Jacobi over-relaxation factor omega; each vertex moves by omega times the
@@ -68,10 +74,11 @@ class SimParams:
   tether_iterations: int = struct.field(pytree_node=False, default=2)
   contact_passes: int = struct.field(pytree_node=False, default=1)
   stretch_solver: str = struct.field(pytree_node=False, default="jacobi")
-  gauss_seidel_sweeps: int = struct.field(pytree_node=False, default=4)
+  gauss_seidel_sweeps: int = struct.field(pytree_node=False, default=2)
   gravity: jnp.ndarray = struct.field(default_factory=lambda: jnp.array([0.0, 0.0, -9.81], jnp.float32))
   density: float = 0.18
   stretch_compliance: float = 0.0
+  compression_compliance: float = 0.2
   bend_compliance: float = 0.3
   relaxation: float = 1.0
   damping: float = 1.0
@@ -106,8 +113,8 @@ class SimParams:
       v = float(getattr(self, name))
       if not v > 0.0:
         raise ValueError(f"SimParams.{name} must be > 0, got {v}")
-    nonneg = ("stretch_compliance", "bend_compliance", "damping", "friction_static",
-              "friction_kinetic", "collision_skin", "self_friction")
+    nonneg = ("stretch_compliance", "compression_compliance", "bend_compliance", "damping",
+              "friction_static", "friction_kinetic", "collision_skin", "self_friction")
     for name in nonneg:
       v = float(getattr(self, name))
       if not v >= 0.0:

@@ -33,7 +33,8 @@ def _solve(model, lists, x, x0, w, nbr, nbr_mask, tdist, tanchor, h, self_collis
     if gauss_seidel:
       for _ in range(p.gauss_seidel_sweeps):
         x, lam_e = stretch.coloured_sweep(x, w, model.colour_nbr, model.colour_rest,
-                                          model.colour_mask, p.stretch_compliance / h**2, lam_e)
+                                          model.colour_mask, p.stretch_compliance / h**2, lam_e,
+                                          p.compression_compliance / h**2)
       dxb, cb, lam_b = stretch.distance_corrections(
           x, w, bend_nbr, bend_rest, bend_mask, p.bend_compliance / h**2, lam_b)
       x = x + om * (dxb / jnp.maximum(cb, 1.0)[None])

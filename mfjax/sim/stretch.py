@@ -167,8 +167,8 @@ def edge_colouring(edges: np.ndarray, num_vertices: int, num_colours: int) -> np
 
 
 def coloured_sweep(x: jax.Array, w: jax.Array, nbr: jax.Array, rest: jax.Array,
-                   mask: jax.Array, alpha_tilde: jax.Array,
-                   lam: jax.Array) -> tuple[jax.Array, jax.Array]:
+                   mask: jax.Array, alpha_tilde: jax.Array, lam: jax.Array,
+                   compression_tilde: jax.Array = 0.0) -> tuple[jax.Array, jax.Array]:
   """One Gauss-Seidel sweep of the edge constraints, colour by colour.
 
   Within a colour every vertex has at most one edge, so both ends of each edge apply
@@ -181,6 +181,11 @@ def coloured_sweep(x: jax.Array, w: jax.Array, nbr: jax.Array, rest: jax.Array,
     nbr: int32 [C, V] the partner of each vertex in colour c (itself: none);
     rest: float32 [C, V] rest lengths; mask: bool [C, V].
     alpha_tilde: compliance / h^2; lam: float32 [C, V] multipliers of this substep.
+    compression_tilde: compression compliance / h^2 (> 0) for edges shorter than rest:
+      such an edge is corrected by C / (w_i + w_j + alpha_tilde + compression_tilde)
+      (PBD-style, without the multiplier: an edge that flips between stretched and
+      compressed within a substep would otherwise carry the stiff tension multiplier into
+      the soft branch and pop). 0 treats compression like tension (XPBD).
   Returns:
     (x float32 [3, V], lam float32 [C, V]).
   """
@@ -188,9 +193,12 @@ def coloured_sweep(x: jax.Array, w: jax.Array, nbr: jax.Array, rest: jax.Array,
     j, r, m, l = t
     d = x[:, j] - x
     dist = safe_norm(d, axis=0)
-    denom = w + w[j] + alpha_tilde
+    c = dist - r
+    soft = (c < 0.0) & (compression_tilde > 0.0)
+    denom = w + w[j] + alpha_tilde + jnp.where(soft, compression_tilde, 0.0)
     active = m & (denom > 0.0)
-    dlam = jnp.where(active, (dist - r - alpha_tilde * l) / jnp.where(active, denom, 1.0), 0.0)
+    num = c - jnp.where(soft, 0.0, alpha_tilde * l)
+    dlam = jnp.where(active, num / jnp.where(active, denom, 1.0), 0.0)
     return x + (w * dlam / dist)[None] * d, l + dlam
 
   return jax.lax.scan(colour, x, (nbr, rest, mask, lam))
