@@ -171,7 +171,12 @@ def outline_mounts(vertices, y_fraction: float = MOUNT_Y_FRACTION,
     left 10 of 36 grasps unreachable; y_fraction 0.45, clearance 0.12: none, and 6
     unreachable waypoints of 1440 (0.35: 1 grasp, 30 waypoints; nearer the hem, the
     bottom-up fold's path runs away from the bases; nearer the neck, it passes beside
-    them).
+    them). Closed loop with the arms, 12 short-sleeve garments at resolution 600 (CPU):
+    no grasp skipped (previous rule: 11 skipped on 6 of them), arm success 11/12 vs
+    floating 10/12, agreement 9/12; the bottom-up fold's hem corners still pass within
+    0.04-0.11 m of a base's axis on some garments (unreachable waypoints). Clearance
+    0.18 (bases ~6 cm further out): 6 grasps skipped, 67 unreachable waypoints instead
+    of 306, agreement 10/12.
 
     Args:
       vertices: a sequence of B arrays [V_b, 3] (or [V_b, 2]), table frame.
