@@ -7,6 +7,13 @@ Prints one JSON object per line: device kind, batch, vertices per garment, subst
 iterations, self-collision on/off, compile seconds (apart from the run), simulated
 seconds per wall-clock second per garment, vertex-substeps/s for the batch. The workload
 is a two-layer garment dropped from 5 cm onto the table (contacts, layers, friction).
+The self-collision lines also give the neighbour-list builds per step and garment (the
+list is rebuilt only when needed; on a GPU the batch is rebuilt when any garment needs
+it, so more often than this per-garment count) and the neighbour slots in use.
+
+Issue goals: CPU, batch 16 with self-collision >= 3x MuJoCo C (`vs_mujoco` reads it per
+garment, `vs_mujoco_throughput` for the whole batch); one H100, >= 1e9 vertex-substeps/s
+with self-collision at batch >= 1024:  python -m experiments.bench_sim --batch 1024 --steps 20
 """
 
 from __future__ import annotations
