@@ -126,32 +126,35 @@ def test_hash_pairs_equal_brute_force():
   x0 = jnp.asarray(v.T)
   args = (jnp.asarray(x.T), x0, m.inv_mass, nbr.T, mask.T, 0.012, 0.4)
   assert int(np.sum(np.any(np.asarray(mask), axis=0))) < m.neighbour_capacity
-  for a, b in zip(collision.collision_corrections(*args), collision._corrections_all_slots(*args)):
+  # (jitted: op-by-op dispatch of these passes costs tens of seconds on the CPU)
+  fast1, full1 = jax.jit(collision.collision_corrections), jax.jit(collision._corrections_all_slots)
+  for a, b in zip(fast1(*args), full1(*args)):
     np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-9)
   batched = (jnp.stack([args[0], args[0][::-1]]),) + args[1:3] + (jnp.stack([args[3]] * 2),
                                                                jnp.stack([args[4]] * 2))
-  fast = jax.vmap(collision.collision_corrections, in_axes=(0, None, None, 0, 0, None, None))
-  full = jax.vmap(collision._corrections_all_slots, in_axes=(0, None, None, 0, 0, None, None))
+  fast = jax.jit(jax.vmap(collision.collision_corrections, in_axes=(0, None, None, 0, 0, None, None)))
+  full = jax.jit(jax.vmap(collision._corrections_all_slots, in_axes=(0, None, None, 0, 0, None, None)))
   for a, b in zip(fast(*batched, 0.012, 0.4), full(*batched, 0.012, 0.4)):
     np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-9)
   loss = lambda f: lambda y: jnp.sum(f(y, *args[1:])[0] ** 2)
-  np.testing.assert_allclose(np.asarray(jax.grad(loss(collision.collision_corrections))(args[0])),
-                             np.asarray(jax.grad(loss(collision._corrections_all_slots))(args[0])),
+  np.testing.assert_allclose(np.asarray(jax.jit(jax.grad(loss(collision.collision_corrections)))(args[0])),
+                             np.asarray(jax.jit(jax.grad(loss(collision._corrections_all_slots)))(args[0])),
                              atol=1e-9)
 
 
 def test_tiny_capacity_sets_overflow_bits():
   v, f, _ = sim.two_layer_cloth(8, 8, 0.02, gap=0.004)
   small = sim.build_model(v, f, sim.SimParams(**FAST), cell_capacity=1, neighbour_capacity=16)
-  s, _ = jax.jit(sim.rollout)(small, sim.init(small), _idle(1))
+  init = jax.jit(sim.init)
+  s, _ = jax.jit(sim.rollout)(small, init(small), _idle(1))
   assert int(s.error_bits) & sim.CELL_OVERFLOW
   assert sim.check_overflow(s)
   roomy = sim.build_model(v, f, cell_capacity=64, neighbour_capacity=2)
-  *_, cov, nov, mc, mn = collision.build_neighbours(
+  *_, cov, nov, mc, mn = jax.jit(collision.build_neighbours, static_argnums=(4, 5))(
       roomy.rest_positions, roomy.vertex_mask, roomy.exclude_nbr, 0.03, 64, 2)
   assert not bool(cov) and bool(nov) and int(mn) > 2
   # The host driver reallocates and redoes the chunk until no overflow remains.
-  s2, frames, grown = sim.rollout_with_retry(small, sim.init(small), _idle(4), chunk_steps=2)
+  s2, frames, grown = sim.rollout_with_retry(small, init(small), _idle(4), chunk_steps=2)
   assert not sim.check_overflow(s2) and frames.shape == (4, v.shape[0], 3)
   assert grown.cell_capacity > 1 and grown.neighbour_capacity > 1
 
