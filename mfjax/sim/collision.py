@@ -114,6 +114,12 @@ def build_neighbours_slot_major(x: jax.Array, vertex_mask: jax.Array, exclude_nb
                       jax.lax.stop_gradient(cutoff), cell_capacity, neighbour_capacity)
 
 
+def _batch_all(axis_size: int, in_batched, args) -> tuple:
+  """custom_vmap rules: broadcast the unbatched arguments to the batch."""
+  return tuple(a if b else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a))
+               for a, b in zip(args, in_batched))
+
+
 @functools.lru_cache(maxsize=None)
 def _build_lists_fn(cell_capacity: int, neighbour_capacity: int):
   """The build for static capacities, with its batching rule (see above)."""
@@ -125,8 +131,7 @@ def _build_lists_fn(cell_capacity: int, neighbour_capacity: int):
 
   @call.def_vmap
   def _rule(axis_size, in_batched, *args):
-    args = tuple(a if b else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a))
-                 for a, b in zip(args, in_batched))
+    args = _batch_all(axis_size, in_batched, args)
     if jax.default_backend() == "cpu":
       out = jax.lax.map(lambda a: one(*a), args)
     else:
@@ -291,8 +296,7 @@ def _corrections_skipping(x, x0, w, nbr, nbr_mask, distance, friction):
 
 @_corrections_skipping.def_vmap
 def _corrections_skipping_rule(axis_size, in_batched, *args):
-  args = tuple(a if b else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a))
-               for a, b in zip(args, in_batched))
+  args = _batch_all(axis_size, in_batched, args)
   if jax.default_backend() == "cpu":
     # Garment by garment, each skipping the slots it does not use.
     out = jax.lax.map(lambda a: _corrections_skipping(*a), args)
