@@ -182,8 +182,7 @@ def _maybe_build_fn(cell_capacity: int, neighbour_capacity: int):
 
   @call.def_vmap
   def _rule(axis_size, in_batched, *args):
-    args = tuple(a if b else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a))
-                 for a, b in zip(args, in_batched))
+    args = _batch_all(axis_size, in_batched, args)
     if jax.default_backend() == "cpu":
       return jax.lax.map(lambda a: one(*a), args), (True,) * 6
     need, x, vertex_mask, exclude_nbr, cutoff, old_nbr, old_mask = args
