@@ -24,11 +24,10 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import struct
 
 from mfjax import sim
-from mfjax.robot.arm import PARK_Q, Arm, Mount, fingertip, garment_mounts, load_arm, outline_mounts
+from mfjax.robot.arm import PARK_Q, Arm, Mount, fingertip, load_arm, outline_mounts
 from mfjax.robot.coupling import interpolate_joint_path, rollout_with_arms
 from mfjax.robot.plan import assign_arms, execute_waypoints
 
@@ -46,22 +45,13 @@ class ArmSetup:
     q_park: jax.Array
 
 
-def make_arm_setup(half_widths=None, arm: Arm | None = None, *, vertices=None,
-                   **mount_kwargs) -> ArmSetup:
-    """ArmSetup for B garments, a leading [B] axis on mounts and q_park: with `vertices`
-    (B arrays [V_b, 3]) the bases fitted to each garment's outline (`outline_mounts`,
-    the closed loop's default), else with half widths float [B] (max |x| of their
-    vertices, m) the bases on the garment's middle line (`garment_mounts`). The arm
-    itself is unbatched: vmap over (mounts, q_park) and rebuild the ArmSetup inside,
-    closing over the arm."""
-    if (half_widths is None) == (vertices is None):
-        raise ValueError("make_arm_setup: give either half_widths or vertices")
+def make_arm_setup(vertices, arm: Arm | None = None, **mount_kwargs) -> ArmSetup:
+    """ArmSetup for B garments (`vertices`: B arrays [V_b, 3]), a leading [B] axis on
+    mounts and q_park: the bases fitted to each garment's outline (`outline_mounts`).
+    The arm itself is unbatched: vmap over (mounts, q_park) and rebuild the ArmSetup
+    inside, closing over the arm."""
     arm = arm or load_arm()
-    if vertices is not None:
-        mounts = outline_mounts(vertices, **mount_kwargs)
-    else:
-        mounts = garment_mounts(jnp.asarray(np.asarray(half_widths, np.float32).reshape(-1)),
-                                **mount_kwargs)
+    mounts = outline_mounts(vertices, **mount_kwargs)
     q_park = jnp.broadcast_to(jnp.asarray(PARK_Q, jnp.float32), (mounts.pos.shape[0], 2, 6))
     return ArmSetup(arm=arm, mounts=mounts, q_park=q_park)
 
