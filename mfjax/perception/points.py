@@ -50,7 +50,10 @@ def point_spacing(cam: Camera, points: jax.Array, mask: jax.Array | None = None,
     distinct neighbour within `tol` of its depth (one layer's point spacing)."""
     n = points.shape[0]
     mask = jnp.ones(n, bool) if mask is None else mask
-    lateral, dz = _pairs(cam, points)
+    return _spacing(*_pairs(cam, points), mask, tol)
+
+
+def _spacing(lateral, dz, mask, tol):
     same = (jnp.abs(dz) < tol) & (lateral > 1e-5) & mask[None, :] & mask[:, None]
     nn = jnp.min(jnp.where(same, lateral, jnp.inf), axis=1)
     ok = mask & jnp.isfinite(nn)
@@ -75,9 +78,9 @@ def visible_points(cam: Camera, points: jax.Array, *, radius: float | jax.Array 
     """
     n = points.shape[0]
     mask = jnp.ones(n, bool) if mask is None else mask
-    if radius is None:
-        radius = radius_factor * point_spacing(cam, points, mask, tol)
     lateral, dz = _pairs(cam, points)
+    if radius is None:
+        radius = radius_factor * _spacing(lateral, dz, mask, tol)
     hides = (lateral < radius) & (dz > tol + slope * lateral) & mask[None, :]
     return mask & ~jnp.any(hides, axis=1)
 
