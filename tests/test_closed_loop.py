@@ -1,5 +1,7 @@
 """Closed loop mechanics with small random-weight models (the shipped models are tested
-by the evaluation tests): shapes, finiteness, grasps, batching, ablation switches."""
+by the evaluation tests): shapes, finiteness, grasps, batching, ablation switches; the
+start-positions path and the per-stage execution-vs-ground-truth errors
+(`episode.execute_stages`)."""
 
 import jax
 import numpy as np
@@ -9,6 +11,7 @@ from loop_models import N, bottom_up_stage, moving_planner, two_tshirts
 from mfjax import sim
 from mfjax.control import episode
 from mfjax.control.closed_loop import LoopConfig
+from mfjax.folding import FoldTiming
 
 LOOP = LoopConfig(replan_frames=3, max_replans=2, settle_frames=1, steps_per_frame=2,
                   num_samples=8)
@@ -47,11 +50,17 @@ def test_shapes_and_finiteness(batch_run, garments):
     assert np.all(tr.plans_used >= 1) and np.all(tr.plans_used <= LOOP.max_replans)
 
 
-def test_contacts_lie_on_the_garment(batch_run, garments):
-    tr = batch_run["trace"]
+@pytest.fixture(scope="module")
+def separated_start(garments):
+    """float32 [B, V_cap, 3]: the garments as the loop starts them (layers separated)."""
     model, _ = sim.build_batch(list(garments), sim.SimParams())
-    start = np.asarray(jax.vmap(lambda m: sim.init(
+    return np.asarray(jax.vmap(lambda m: sim.init(
         m, separate_iterations=episode.SEPARATE_ITERATIONS))(model).positions)
+
+
+def test_contacts_lie_on_the_garment(batch_run, garments, separated_start):
+    tr = batch_run["trace"]
+    start = separated_start
     for b, g in enumerate(garments):
         assert tr.contact_valid[b, 0, 0].any(), "no contact chosen for a moving plan"
         c = tr.contacts[b, 0, 0][tr.contact_valid[b, 0, 0]]
@@ -84,3 +93,121 @@ def test_bad_config_is_rejected():
         LoopConfig(mode="teleport").validate()
     with pytest.raises(ValueError, match="replan_frames"):
         LoopConfig(replan_frames=0).validate()
+
+
+# --------------------------------------------- start positions, per-stage execution
+
+def test_start_positions_reproduce_the_default(planner, garments, stages, batch_run):
+    # The rest shape given explicitly (one array per garment) is the default start.
+    out = episode.run_closed_loop(planner, garments, stages, seed=0, config=LOOP,
+                                  start_positions=[g.vertices for g in garments])
+    for b, g in enumerate(garments):
+        v = g.num_vertices
+        np.testing.assert_allclose(out["frames"][b, :, :v], batch_run["frames"][b, :, :v], atol=1e-5)
+    # A start moved 5 cm along x folds the same way 5 cm along x (the physics, the plan
+    # of a centred cloud and the contacts are translation invariant): the start is used.
+    shift = np.array([0.05, 0.0, 0.0], np.float32)
+    moved = episode.run_closed_loop(planner, garments, stages, seed=0, config=LOOP,
+                                    start_positions=[g.vertices + shift for g in garments])
+    for b, g in enumerate(garments):
+        v = g.num_vertices
+        np.testing.assert_allclose(moved["frames"][b, :, :v] - shift, batch_run["frames"][b, :, :v],
+                                   atol=1e-3)
+    with pytest.raises(ValueError, match="2 garments"):
+        episode.run_closed_loop(planner, garments, stages, config=LOOP,
+                                start_positions=[garments[0].vertices])
+    bad = [g.vertices.copy() for g in garments]
+    bad[1][3, 2] = np.nan
+    with pytest.raises(ValueError, match="not all finite"):
+        episode.run_closed_loop(planner, garments, stages, config=LOOP, start_positions=bad)
+
+
+# Ground truth on a finer time grid than the loop's: a frame is 1 simulator step (the
+# loop's frames are LOOP.steps_per_frame = 2), so frame 10 is the loop's frame 5.
+FINE = FoldTiming(frames=20, move_frames=14, steps_per_frame=1)
+
+
+def _truth_from_loop(garments, loop_frames):
+    """An 'oracle' whose stage is the loop's own fold from rest: frame f = the loop at step
+    f (interpolated between its frames, held after its last)."""
+    model, _ = sim.build_batch(list(garments), sim.SimParams())
+    rest = np.asarray(model.rest_positions)
+    steps = LOOP.frames_per_stage * LOOP.steps_per_frame
+    grid = np.concatenate([rest[:, None], loop_frames], axis=1)  # loop frames 0..T
+    frames = []
+    for f in range(FINE.frames + 1):
+        u = min(f * FINE.steps_per_frame, steps) / LOOP.steps_per_frame
+        a = int(u)
+        frames.append(grid[:, a] if a == u else 0.5 * (grid[:, a] + grid[:, a + 1]))
+    return {"stage_frames": [np.stack(frames, axis=1)], "task_ids": ["short-sleeve/bottom-up"],
+            "timing": FINE}
+
+
+@pytest.fixture(scope="module")
+def perfect(planner, garments, stages, batch_run):
+    oracle = _truth_from_loop(garments, batch_run["frames"])
+    (res,) = episode.execute_stages(planner, garments, stages, seed=0, config=LOOP, oracle=oracle)
+    return oracle, res
+
+
+def test_perfect_execution_has_zero_error(perfect, garments):
+    oracle, res = perfect
+    gt = oracle["stage_frames"][0]
+    for b in range(len(garments)):
+        ids = res.point_ids[b]
+        np.testing.assert_array_equal(ids, episode.observation_ids(garments[b].num_vertices, N, b))
+        np.testing.assert_allclose(res.truth[b], gt[b][[0, 10, 20]][:, ids], atol=0)
+    m = res.metrics
+    assert np.all(m["still_l2_final"] > 0.02)  # the cloth moved
+    assert np.all(m["exec_l2_frame10"] < 1e-4) and np.all(m["exec_l2_final"] < 1e-4)
+    assert np.all(m["exec_chamfer_final"] < 1e-4)
+    assert np.all(m["plan_l2_frame20"] > 1e-3)  # the plan is not the truth
+
+
+def test_stage_errors_equal_numpy(perfect, garments):
+    from scipy.spatial import cKDTree
+    _, res = perfect
+
+    def chamfer(a, b):
+        return 0.5 * (cKDTree(b).query(a)[0].mean() + cKDTree(a).query(b)[0].mean())
+
+    l2 = lambda a, b: np.sqrt(((a.astype(np.float64) - b) ** 2).sum(-1)).mean()
+    for b in range(len(garments)):
+        t, e, p = res.truth[b], res.executed[b], res.plan[b]
+        want = {"plan_l2_frame10": l2(p[0], t[1]), "plan_l2_frame20": l2(p[1], t[2]),
+                "plan_chamfer_final": chamfer(p[1], t[2]), "exec_l2_frame10": l2(e[0], t[1]),
+                "exec_l2_final": l2(e[1], t[2]), "exec_chamfer_final": chamfer(e[1], t[2]),
+                "still_l2_frame10": l2(t[0], t[1]), "still_l2_final": l2(t[0], t[2])}
+        for k, v in want.items():
+            np.testing.assert_allclose(res.metrics[k][b], v, rtol=1e-4, atol=2e-6, err_msg=k)
+    # Errors of a moved execution: the truth shifted by 3 cm gives 3 cm.
+    shifted = res.truth[:, 1:] + np.array([0.0, 0.03, 0.0], np.float32)
+    m = episode.stage_errors(res.truth, shifted, shifted)
+    np.testing.assert_allclose(m["exec_l2_frame10"], 0.03, rtol=1e-5)
+    np.testing.assert_allclose(m["plan_l2_frame20"], 0.03, rtol=1e-5)
+
+
+def test_recorded_plan_is_the_planners(perfect, garments, separated_start):
+    # The moving planner offsets every point by the same normalised path: frame 10 by
+    # (0, 0.1, 0.1) and frame 20 by (0, 0.2, 0) times the observed cloud's radius, from
+    # the observation (the start with its layers separated).
+    _, res = perfect
+    for b in range(len(garments)):
+        obs = separated_start[b][res.point_ids[b]]
+        scale = np.max(np.linalg.norm(obs - obs.mean(0), axis=-1))
+        for j, offset in enumerate([(0, 0.1, 0.1), (0, 0.2, 0)]):
+            want = np.broadcast_to(np.multiply(offset, scale), obs.shape)
+            np.testing.assert_allclose(res.plan[b, j] - obs, want, atol=2e-4)
+
+
+def test_execute_stages_rejects_bad_input(planner, garments, stages, perfect):
+    oracle, _ = perfect
+    with pytest.raises(ValueError, match="vertices"):
+        episode.execute_stages(planner, garments, stages, config=LOOP.replace(observe="camera"),
+                               oracle=oracle)
+    with pytest.raises(ValueError, match="oracle folded"):
+        episode.execute_stages(planner, garments, stages, config=LOOP,
+                               oracle={**oracle, "task_ids": ["short-sleeve/left"]})
+    short = LOOP.replace(replan_frames=1, max_replans=1, settle_frames=0)
+    with pytest.raises(ValueError, match="ends before frame 10"):
+        episode.execute_stages(planner, garments, stages, config=short, oracle=oracle)

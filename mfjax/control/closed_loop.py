@@ -62,6 +62,9 @@ class LoopConfig:
       needs `camera`).
     arm_splits: capsule push-outs of the cloth per simulator step (divides the substeps).
     camera_tile: raster tile (pixels) of the camera's z-buffer (`perception.tile_for`).
+    record_plans: keep each stage's first plan (the CVAE's trajectory from the stage's
+      first observation) in `LoopTrace.plans` (off by default: the trace stays small and
+      the default loop compiles as before).
     """
 
     replan_frames: int = struct.field(pytree_node=False, default=10)
@@ -75,6 +78,7 @@ class LoopConfig:
     observe: str = struct.field(pytree_node=False, default="vertices")
     arm_splits: int = struct.field(pytree_node=False, default=3)
     camera_tile: int = struct.field(pytree_node=False, default=16)
+    record_plans: bool = struct.field(pytree_node=False, default=False)
 
     def validate(self) -> "LoopConfig":
         if self.mode not in MODES:
@@ -117,6 +121,8 @@ class LoopTrace:
     error_bits: int32, the simulator's error bits.
     arm: `robot.ArmTrace` with robot="arm", else None.
     camera: `perception.CameraTrace` with observe="camera", else None.
+    plans: float32 [S, M, N, 3] with config.record_plans (each stage's first plan, world
+      coordinates, frame 0 = the stage's first observation), else None.
     """
 
     frames: jax.Array
@@ -126,6 +132,7 @@ class LoopTrace:
     error_bits: jax.Array
     arm: Any = None
     camera: Any = None
+    plans: Any = None
 
 
 def _segment_controls(start, waypoints, on, steps_per_frame: int):
@@ -186,7 +193,7 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
     horizon = 1 if config.mode == "next_step" else k
     if stage_lower_half is None:
         stage_lower_half = tuple(g == 2 for g in stage_grippers)
-    frames_all, contacts_all, valid_all, used_all = [], [], [], []
+    frames_all, contacts_all, valid_all, used_all, plans_all = [], [], [], [], []
     for s, num_grippers in enumerate(stage_grippers):
         lower_half = bool(stage_lower_half[s])
         emb = stage_embeddings[s]
@@ -215,8 +222,9 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
             else:
                 pts = st.positions[point_ids]
             traj = _plan(planner, pts, emb, k_plan)  # [21, N, 3]
-            if config.mode == "open_loop":
+            if config.mode == "open_loop" or config.record_plans:
                 first_traj = jnp.where(r == 0, traj, first_traj)
+            if config.mode == "open_loop":
                 # Execute the one plan made at the stage's start, segment after segment.
                 idx = jnp.clip(jnp.arange(1, k + 1) + r * k, 0, traj.shape[0] - 1)
                 seg = first_traj[idx]  # [k, N, 3]
@@ -292,8 +300,9 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
         init = (state, jnp.zeros(2, jnp.int32), jnp.zeros(2, bool), jnp.asarray(False),
                 jnp.zeros((planner.cvae_config.num_frames, point_ids.shape[0], 3), jnp.float32),
                 k_stage, {"q": q_arm} if arm_mode else {})
-        (state, _, _, _, _, _, ext), (fr, cpos, cval, active, ext_out) = jax.lax.scan(
+        (state, _, _, _, first_plan, _, ext), (fr, cpos, cval, active, ext_out) = jax.lax.scan(
             one_plan, init, jnp.arange(config.max_replans))
+        plans_all.append(first_plan)
         if camera_mode:
             cam_stages.append(ext_out)
         if arm_mode:
@@ -342,5 +351,6 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
     trace = LoopTrace(frames=jnp.concatenate(frames_all, axis=0),
                       contacts=jnp.stack(contacts_all), contact_valid=jnp.stack(valid_all),
                       plans_used=jnp.stack(used_all), error_bits=state.error_bits,
-                      arm=arm_trace, camera=cam_trace)
+                      arm=arm_trace, camera=cam_trace,
+                      plans=jnp.stack(plans_all) if config.record_plans else None)
     return state, trace
