@@ -150,7 +150,7 @@ def main(argv=None):
   ap.add_argument("--garments", action="store_true",
                   help="procedural T-shirts instead of the two-layer grid cloth")
   ap.add_argument("--side", type=int, default=32, help="grid cloth side (2 side^2 - 2 side verts)")
-  ap.add_argument("--stretch-solver", default="jacobi", choices=["jacobi", "gauss_seidel"])
+  ap.add_argument("--stretch-solver", default="gauss_seidel", choices=["jacobi", "gauss_seidel"])
   ap.add_argument("--oracle", type=int, default=0,
                   help="fold N garments per category (default sequences) under each of "
                        "--solvers and print the oracle success; skips the speed runs")

@@ -110,7 +110,7 @@ def test_hanging_from_one_shoulder_strain(tshirt, solver):
       strain.mean(), np.percentile(strain, 99), strain.max()))
   # The bound. Gauss-Seidel, 2 sweeps with soft compression (its defaults),
   # measured: p99 0.9 %, max 2.4 % (4 sweeps with stiff compression: max 2.5 %; 2 sweeps
-  # with stiff compression: 4.5 %). The Jacobi default measures mean 0.4 %, p99 4.6 %, max 10.5 % (add "jacobi" above to see):
+  # with stiff compression: 4.5 %). The Jacobi solver measures mean 0.4 %, p99 4.6 %, max 10.5 % (add "jacobi" above to see):
   # its worst edges are the neckline chain (front and back), whose vertices all sit at
   # their tether limit (r = d) - the geodesics to the far shoulder wrap around the neck
   # hole, so that chain carries the far side's weight sideways, which the radial tethers

@@ -18,8 +18,9 @@ class SimParams:
 
   Defaults are tuned for cotton-like two-layer garments meshed at edge lengths of about
   1-2.5 cm: a T-shirt dropped from 10 cm settles flat in well under 1 s. Held by one
-  shoulder it hangs with a max edge strain under 3 % with stretch_solver="gauss_seidel"
-  (about 10 % with the default Jacobi solver; see tests/test_sim_garment.py).
+  shoulder it hangs with a max edge strain of 2.4 % with the default Gauss-Seidel solver at
+  a 3.4 cm edge length (4.7 % at 2 cm; the Jacobi solver: 10.5 % and 15.9 %; see
+  tests/test_sim_garment.py).
 
   Attributes:
     dt: seconds per `step` (one recorded frame), e.g. 1/60.
@@ -33,9 +34,10 @@ class SimParams:
     tether_iterations: geodesic-distance sweeps per step for the tethers of held vertices
       (static; 0 disables tethers). A sweep advances the distance front by about one edge.
     contact_passes: alternating self-collision / table passes per iteration (static).
-    stretch_solver: "jacobi" (averaged Jacobi over each vertex's incident edges, the
-      default) or "gauss_seidel" (edge-coloured Gauss-Seidel sweeps; max edge strain of a
-      hanging T-shirt ~2.4 % instead of ~10 %, see tests/test_sim_garment.py) (static).
+    stretch_solver: "gauss_seidel" (edge-coloured Gauss-Seidel sweeps, the default) or
+      "jacobi" (averaged Jacobi over each vertex's incident edges: about 1.5x cheaper on
+      the CPU, but a hanging T-shirt stretches ~10 % instead of ~2.4 %, see
+      tests/test_sim_garment.py) (static).
     gauss_seidel_sweeps: coloured sweeps of the stretch constraints per iteration when
       stretch_solver is "gauss_seidel" (static; bending stays one Jacobi pass).
     gravity: float32 [3], m/s^2.
@@ -73,7 +75,7 @@ class SimParams:
   collision_every: int = struct.field(pytree_node=False, default=5)
   tether_iterations: int = struct.field(pytree_node=False, default=2)
   contact_passes: int = struct.field(pytree_node=False, default=1)
-  stretch_solver: str = struct.field(pytree_node=False, default="jacobi")
+  stretch_solver: str = struct.field(pytree_node=False, default="gauss_seidel")
   gauss_seidel_sweeps: int = struct.field(pytree_node=False, default=2)
   gravity: jnp.ndarray = struct.field(default_factory=lambda: jnp.array([0.0, 0.0, -9.81], jnp.float32))
   density: float = 0.18
