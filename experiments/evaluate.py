@@ -9,9 +9,18 @@ xArm6 arms (`robot="arm"`) beside the floating grippers: both success rates, the
 agreement per garment (issue 10: >= 80 %), unreachable waypoints and skipped grasps.
 `--arm-only` runs Table I's held-out rows and Table IV only.
 
-Writes DIR/tables.md, DIR/table1.csv, DIR/table2.csv, DIR/table3.csv, DIR/table4.csv, DIR/episodes.jsonl
-(one line per folded garment) and DIR/final_states.png (contact sheet). Success
-thresholds (mfjax.metrics.SUCCESS_THRESHOLDS) are printed beside every success rate.
+Table V (issue 6: the trajectory model's error after execution): every stage of the
+held-out garments executed by the closed loop from the oracle's state before that stage
+and compared with the oracle's frames of the stage (the ground truth a dataset record
+holds), beside the error of the loop's first plan from the same start and the still
+baseline (`mfjax.control.episode.execute_stages`). On in full runs for every held-out
+garment (`--stage-garments N` for fewer, `--no-stages` to skip); in --quick for one
+garment per category. `--stages-only` runs the oracle and Table V only.
+
+Writes DIR/tables.md, DIR/table1.csv, DIR/table2.csv, DIR/table3.csv, DIR/table4.csv,
+DIR/table5.csv, DIR/episodes.jsonl (one line per folded garment, and per garment-stage
+of Table V) and DIR/final_states.png (contact sheet). Success thresholds
+(mfjax.metrics.SUCCESS_THRESHOLDS) are printed beside every success rate.
 """
 
 from __future__ import annotations
@@ -56,6 +65,11 @@ def parse_args(argv=None):
     p.add_argument("--no-arm", action="store_true", help="skip Table IV")
     p.add_argument("--arm-only", action="store_true",
                    help="only Table I's held-out rows and Table IV (arm vs floating agreement)")
+    p.add_argument("--no-stages", action="store_true", help="skip Table V")
+    p.add_argument("--stages-only", action="store_true",
+                   help="only the oracle and Table V (per-stage execution vs ground truth)")
+    p.add_argument("--stage-garments", type=int, default=None,
+                   help="garments per category in Table V (default: all held-out; 1 in --quick)")
     p.add_argument("--embeddings", help=".npz of precomputed text embeddings (machines without "
                    "the MiniLM weights); Table II then needs the real encoder and is skipped "
                    "when it is missing")
@@ -111,6 +125,43 @@ def summarize(rows):
     return {"n": len(rows), "rectangularity": rate([r["rectangularity"] for r in rows]),
             "area_ratio": rate([r["area_ratio"] for r in rows]),
             "success": rate([r["success"] for r in rows])}
+
+
+def stage_table(planner, garments, category, task_ids, oracle, encoder, args, episodes):
+    """Table V rows of one category (one per stage), and its garment-stage lines in
+    `episodes`: `episode.execute_stages` in batches of args.batch, the oracle's frames
+    (`episode.run_oracle` of a superset of the garments, first rows) as ground truth."""
+    from mfjax.control import episode
+    from mfjax.control.closed_loop import LoopConfig
+
+    stages = episode.stages_from_tasks(task_ids, encoder)
+    config = LoopConfig(**ABLATIONS["Ours (re-plan every 10 frames)"]).validate()
+    per_stage = {t: [] for t in task_ids}
+    t0 = time.time()
+    for s in range(0, len(garments), args.batch):
+        chunk = garments[s:s + args.batch]
+        part = {**oracle, "stage_frames": [f[s:s + len(chunk)] for f in oracle["stage_frames"]]}
+        for res in episode.execute_stages(planner, chunk, stages, seed=args.seed + s,
+                                          config=config, oracle=part):
+            for b, g in enumerate(chunk):
+                r = {k: float(v[b]) for k, v in res.metrics.items()}
+                r.update(garment=g.name, category=category, table="V-stage", task_id=res.task_id,
+                         plans_used=int(res.plans_used[b]), error_bits=int(res.error_bits[b]))
+                episodes.write(json.dumps(r) + "\n")
+                per_stage[res.task_id].append(r)
+    seconds = time.time() - t0
+    print(f"Table V {category}: {len(garments)} garments x {len(task_ids)} stages in "
+          f"{seconds:.0f} s (compilation included)", file=sys.stderr)
+    rows = []
+    for tid, rs in per_stage.items():
+        row = {"category": category, "stage": tid, "n": len(rs), "seconds": round(seconds, 1),
+               "plans_used": rate([r["plans_used"] for r in rs]),
+               "nonfinite": int(sum(not np.isfinite(r["exec_l2_final"]) for r in rs))}
+        for k in episode.STAGE_METRICS:
+            v = np.array([r[k] for r in rs], np.float64)
+            row[k] = float(np.nanmean(v)) if np.isfinite(v).any() else float("nan")
+        rows.append(row)
+    return rows
 
 
 def main(argv=None) -> int:
@@ -172,8 +223,10 @@ def main(argv=None) -> int:
 
     default_text = {c: ", then ".join(
         sample_instruction(t, 0, "seen") for t in stages_for(c)) for c in CATS}
-    table1, table2, table3, table4 = [], [], [], []
+    table1, table2, table3, table4, table5 = [], [], [], [], []
     with_arm = (args.arm or args.arm_only or not args.quick) and not args.no_arm
+    with_stages = not (args.no_stages or args.arm_only)
+    n_stages = args.stage_garments if args.stage_garments is not None else (1 if args.quick else n)
     if args.arm_only:
         ablations = {}
     for c in tqdm(cats, desc="categories"):
@@ -183,6 +236,11 @@ def main(argv=None) -> int:
         orows = [episode.score(c, g, oracle["final"][b]) for b, g in enumerate(held)]
         table1.append({"category": c, "set": "oracle (heuristic)", **summarize(orows)})
         plan = list(stages_for(c))
+        if with_stages and n_stages > 0:
+            table5 += stage_table(planner, held[:n_stages], c, plan, oracle, encoder or text_encoder,
+                                  args, episodes)
+        if args.stages_only:
+            continue
         rows = run(held, c, plan, ABLATIONS["Ours (re-plan every 10 frames)"],
                    "I-held-out", oracle_finals, default_text[c])
         by_garment = {r["garment"]: r for r in rows}
@@ -258,6 +316,7 @@ def main(argv=None) -> int:
     write_csv("table2.csv", table2)
     write_csv("table3.csv", table3)
     write_csv("table4.csv", table4)
+    write_csv("table5.csv", table5)
     th = metrics.SUCCESS_THRESHOLDS
 
     def md(rows, cols):
@@ -284,7 +343,8 @@ def main(argv=None) -> int:
                                                      "area_ratio", "success", "iou_with_oracle"])
     text += "\n## Table II: seen vs unseen instruction phrasings\n\n" + md(
         table2, ["category", "phrasing", "n", "matched_default_plan", "rectangularity",
-                 "area_ratio", "success"]) if table2 else "\n## Table II: skipped (no sentence encoder)\n"
+                 "area_ratio", "success"]) if table2 else (
+        "" if args.stages_only or args.arm_only else "\n## Table II: skipped (no sentence encoder)\n")
     if table3:
         text += "\n## Table III: ablations\n\n" + md(
             table3, ["category", "method", "n", "rectangularity", "area_ratio", "success"])
@@ -296,6 +356,21 @@ def main(argv=None) -> int:
                      table4, ["category", "n", "success_floating", "success_arm", "agreement",
                               "rectangularity_arm", "area_ratio_arm", "unreachable_waypoints",
                               "grasps_skipped"]))
+    if table5:
+        text += ("\n## Table V: per-stage execution vs ground truth (metres)\n\n"
+                 "Each stage of the held-out garments starts from the oracle's state before "
+                 "it. plan: the loop's first plan (CVAE, z at the prior mode) against the "
+                 "oracle's frames 10 and 20 of the stage; exec: the closed loop's execution "
+                 "of the stage, at frame 10's time (60 simulator steps: one to one with the "
+                 "dataset's frames) and at its settled end (the loop re-plans every 10 "
+                 "frames until its plan says done, then settles; 46 frames in all) against "
+                 "the oracle's frame 20 (settled); L2 = mean per-point distance over the "
+                 "2048 observed vertices, Chamfer symmetric; still: the error if nothing "
+                 "moves. plans: plans the loop used (mean).\n\n" + md(
+                     table5, ["category", "stage", "n", "plan_l2_frame10", "plan_l2_frame20",
+                              "plan_chamfer_final", "exec_l2_frame10", "exec_l2_final",
+                              "exec_chamfer_final", "still_l2_frame10", "still_l2_final",
+                              "plans_used", "nonfinite"]))
     with open(os.path.join(args.out, "tables.md"), "w") as f:
         f.write(text)
     if finals:
