@@ -99,8 +99,10 @@ def test_bad_config_is_rejected():
 
 def test_start_positions_reproduce_the_default(planner, garments, stages, batch_run):
     # The rest shape given explicitly (one array per garment) is the default start.
+    # (rows past a garment's vertices, e.g. another batch's padding, are ignored)
+    padded = [np.concatenate([g.vertices, np.full((40, 3), np.nan, np.float32)]) for g in garments]
     out = episode.run_closed_loop(planner, garments, stages, seed=0, config=LOOP,
-                                  start_positions=[g.vertices for g in garments])
+                                  start_positions=padded)
     for b, g in enumerate(garments):
         v = g.num_vertices
         np.testing.assert_allclose(out["frames"][b, :, :v], batch_run["frames"][b, :, :v], atol=1e-5)

@@ -151,10 +151,10 @@ def hardware_inputs(garments: Sequence, config: LoopConfig, mounts=None):
 
 
 def _start_positions(garments: Sequence, start_positions, rest: np.ndarray) -> np.ndarray:
-    """float32 [B, V_cap, 3]: `start_positions` ([B, n, 3], or one [n_i, 3] array per
-    garment, n at least the garment's vertex count) over the rest positions `rest`
-    [B, V_cap, 3]: rows past n keep the rest positions, rows past V_cap (padding of a
-    larger batch) are dropped."""
+    """float32 [B, V_cap, 3]: the rest positions `rest` [B, V_cap, 3] with each garment's
+    vertex rows taken from `start_positions` ([B, n, 3], or one [n_i, 3] array per
+    garment, n at least the garment's vertex count); the rows past a garment's vertices
+    are padding (another batch's, say) and ignored: the padding keeps the rest positions."""
     b, cap = rest.shape[:2]
     if isinstance(start_positions, (list, tuple)):
         if len(start_positions) != b:
@@ -173,8 +173,7 @@ def _start_positions(garments: Sequence, start_positions, rest: np.ndarray) -> n
                              f"n >= {g.num_vertices} (its vertices), got {x.shape}")
         if not np.all(np.isfinite(x[:g.num_vertices])):
             raise ValueError(f"start_positions of garment {g.name!r} are not all finite")
-        n = min(x.shape[0], cap)
-        out[i, :n] = x[:n]
+        out[i, :g.num_vertices] = x[:g.num_vertices]
     return out
 
 
@@ -186,7 +185,7 @@ def run_closed_loop(planner: Planner, garments: Sequence, stages: StagePlan, see
 
     `start_positions` (optional): where the garments start instead of their rest shape,
     float [B, n, 3] or a list of B arrays [n_i, 3] (n at least the garment's vertex
-    count; rows past a garment's vertices are padding: the batch's own padding keeps the
+    count; rows past a garment's vertices are ignored: the batch's padding keeps the
     rest positions); the garments start at rest there (zero velocity), after the same
     collision separation as the default start (`SEPARATE_ITERATIONS` position-only
     projections).
