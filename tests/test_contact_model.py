@@ -54,6 +54,43 @@ def test_ensemble_equals_separate_calls(setup):
     np.testing.assert_array_equal(np.asarray(a.confidence), np.asarray(b.confidence))
 
 
+@pytest.mark.parametrize("hidden2, ng", [(32, 2), (0, 1)])
+def test_select_contacts_equals_full_ensemble(setup, hidden2, ng):
+    """select_contacts decodes directions only at the NMS peaks: the same contacts as the
+    selection on the full [S, N] heat and [S, N, 3] direction maps of `ensemble`."""
+    cfg, params, rec = setup
+    if hidden2 == 0:
+        cfg = dataclasses.replace(cfg, decoder_hidden2=0)
+        params = jax.jit(cc.init_params, static_argnums=(0, 2))(cfg, jax.random.key(5), N)
+    sel = ct.SelectionConfig(nms_min_neighbors=2)
+    traj = rec["trajectory"]
+    mask = jnp.asarray(ct.lower_half_mask(jnp.asarray(traj[0])))
+
+    def full(p, t, m, k, ng):
+        inputs = cc.prepare_inputs(p, t, cfg)
+        heat, d = cc.ensemble(params, cfg, inputs, jax.random.split(k, 48))
+        return ct.select_from_predictions(p, heat, d, m, ng, sel), heat
+
+    def fast(p, t, m, k, ng):
+        inputs = cc.prepare_inputs(p, t, cfg)
+        heat = cc.ensemble_heat(params, cfg, inputs, jax.random.split(k, 48))[0]
+        return ct.select_contacts(params, cfg, p, t, k, ng, m, 48, sel), heat
+
+    a, b, m = (0, 10, mask) if ng == 2 else (5, 15, jnp.ones(N, bool))
+    key = jax.random.key(7 + ng)
+    (c_full, h_full) = jax.jit(full, static_argnums=4)(traj[a], traj[b], m, key, ng)
+    (c_fast, h_fast) = jax.jit(fast, static_argnums=4)(traj[a], traj[b], m, key, ng)
+    np.testing.assert_allclose(np.asarray(h_fast), np.asarray(h_full), atol=2e-6)
+    np.testing.assert_array_equal(np.asarray(c_fast.vertex_index), np.asarray(c_full.vertex_index))
+    np.testing.assert_array_equal(np.asarray(c_fast.confidence), np.asarray(c_full.confidence))
+    np.testing.assert_array_equal(np.asarray(c_fast.valid), np.asarray(c_full.valid))
+    assert np.asarray(c_fast.valid)[0]
+    np.testing.assert_allclose(np.asarray(c_fast.direction), np.asarray(c_full.direction),
+                               atol=2e-5)
+    np.testing.assert_allclose(np.asarray(c_fast.group_mean), np.asarray(c_full.group_mean),
+                               atol=1e-6)
+
+
 def test_select_contacts_jit_end_to_end(setup):
     cfg, params, rec = setup
     f = jax.jit(ct.select_contacts,

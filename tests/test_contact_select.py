@@ -1,5 +1,6 @@
 """Contact selection (NMS, grouping, picking, masks, "w/o MF") and geometry vs NumPy."""
 
+import dataclasses
 import functools
 import math
 
@@ -39,17 +40,22 @@ def np_nms(points, heat, mask, cfg, capacity):
     return np.array(out + [-1] * (capacity - len(out))), np.array(valid)
 
 
-def np_group(pos, dirs, valid, pthr, dthr):
+def np_group(pos, dirs, valid, pthr, dthr, sample_id=None):
     seeds, label = [], []
     for i in range(len(pos)):
         if not valid[i]:
             label.append(len(pos))
             continue
-        for j in seeds:
-            if (np.linalg.norm(pos[i] - pos[j]) <= pthr
-                    and np.linalg.norm(dirs[i] - dirs[j]) <= dthr):
-                label.append(j)
-                break
+        ok = [j for j in seeds
+              if np.linalg.norm(pos[i] - pos[j]) <= pthr
+              and np.linalg.norm(dirs[i] - dirs[j]) <= dthr]
+        if sample_id is not None:
+            # A group holding an earlier entry of i's sample is closed; the nearest seed.
+            ok = [j for j in ok if not any(label[k] == j and sample_id[k] == sample_id[i]
+                                           for k in range(i))]
+            ok = sorted(ok, key=lambda j: (np.sum((pos[i] - pos[j]) ** 2), j))
+        if ok:
+            label.append(ok[0])
         else:
             seeds.append(i)
             label.append(i)
@@ -70,8 +76,9 @@ def np_select(points, heat, direction, mask, num_grippers, cfg):
     idx, ok, dirs = np.array(idx), np.array(ok), np.array(dirs, np.float64)
     dirs = dirs / np.maximum(np.linalg.norm(dirs, axis=1, keepdims=True), 1e-12)
     pos = pn[idx]
+    sid = np.arange(len(pos)) // num_grippers if cfg.one_vote_per_sample else None
     label, size = np_group(pos, dirs, ok, cfg.group_position_threshold,
-                           cfg.group_direction_threshold)
+                           cfg.group_direction_threshold, sid)
     groups = [j for j in range(len(pos)) if size[j] > 0]
     if not groups:
         return [], [], []
@@ -167,12 +174,54 @@ def test_greedy_group_matches_numpy(seed):
     dirs = rng.normal(size=(m, 3))
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
     valid = rng.random(m) < 0.9
-    label, size = jax.jit(ct.greedy_group, static_argnums=(3, 4))(
-        pos.astype(np.float32), dirs.astype(np.float32), valid, 0.5, 1.0)
+    group = jax.jit(ct.greedy_group, static_argnums=(3, 4))
+    label, size = group(pos.astype(np.float32), dirs.astype(np.float32), valid, 0.5, 1.0)
     want_label, want_size = np_group(pos, dirs, valid, 0.5, 1.0)
     np.testing.assert_array_equal(np.asarray(label), want_label)
     np.testing.assert_array_equal(np.asarray(size), want_size)
     assert want_size.max() >= 3
+    # One vote per sample: entries 2s, 2s+1 (one sample's two peaks) never share a group.
+    # Half of the pairs are near each other, so that the constraint bites.
+    close = np.repeat(rng.random(m // 2) < 0.5, 2) & (np.arange(m) % 2 == 1)
+    pos[close] = pos[np.where(close)[0] - 1] + 0.05 * rng.normal(size=(close.sum(), 3))
+    dirs[close] = dirs[np.where(close)[0] - 1]
+    sid = np.arange(m) // 2
+    label, size = group(pos.astype(np.float32), dirs.astype(np.float32), valid, 0.5, 1.0,
+                        sid.astype(np.int32))
+    want_label, want_size = np_group(pos, dirs, valid, 0.5, 1.0, sid)
+    np.testing.assert_array_equal(np.asarray(label), want_label)
+    np.testing.assert_array_equal(np.asarray(size), want_size)
+    pair = valid[0::2] & valid[1::2]
+    assert (want_label[0::2][pair] != want_label[1::2][pair]).all()
+    # The constraint bites on these inputs (some pair would share a group without it).
+    free, _ = np_group(pos, dirs, valid, 0.5, 1.0)
+    assert (free[0::2][pair] == free[1::2][pair]).any()
+
+
+def test_one_vote_keeps_two_close_contacts(jit_select):
+    """Two grasp points closer than group_position_threshold (the corners of a narrow
+    bottom edge): one vote per sample keeps both; the paper's grouping merges them into
+    one group and loses the second contact."""
+    rng = np.random.default_rng(11)
+    n, s = 400, 16
+    pts = random_cloud(rng, n)
+    pn, _, _ = np_normalize(pts)
+    a, b = np.argmin(((pn - [-0.2, -0.6, 0]) ** 2).sum(1)), np.argmin(((pn - [0.2, -0.6, 0]) ** 2).sum(1))
+    d2 = ((pn[:, None] - pn[[a, b]][None]) ** 2).sum(-1)
+    heat = np.repeat(np.exp(-d2 / (2 * 0.05 ** 2)).max(1)[None], s, 0).astype(np.float32)
+    heat += 0.01 * rng.random(heat.shape).astype(np.float32)
+    direction = np.tile(np.array([0.0, 1.0, 0.0], np.float32), (s, n, 1))
+    mask = np.ones(n, bool)
+    cfg = ct.SelectionConfig(nms_min_neighbors=3, min_separation=0.167)
+    got = jit_select(pts, heat, direction, mask, 2, cfg)
+    assert np.asarray(got.valid).all()
+    assert np.asarray(got.confidence).tolist() == [s, s]
+    chosen = {int(v) for v in np.asarray(got.vertex_index)}
+    near = lambda i, c: np.linalg.norm(pts[i] - pts[c]) <= 0.03
+    assert any(near(v, a) for v in chosen) and any(near(v, b) for v in chosen)
+    old = jit_select(pts, heat, direction, mask, 2,
+                     dataclasses.replace(cfg, one_vote_per_sample=False))
+    assert not bool(old.valid[1]) and int(old.confidence[0]) == 2 * s
 
 
 @pytest.mark.parametrize("seed,num_grippers", [(0, 1), (1, 2), (2, 2), (3, 1)])
@@ -187,7 +236,8 @@ def test_select_matches_numpy(jit_select, seed, num_grippers):
     direction[:, :, 0] += 2.0  # mostly +x, so groups agree in direction
     direction /= np.linalg.norm(direction, axis=-1, keepdims=True)
     mask = np.ones(n, bool)
-    cfg = ct.SelectionConfig(nms_min_neighbors=3)
+    # (seed 2: the paper's grouping, without one vote per sample)
+    cfg = ct.SelectionConfig(nms_min_neighbors=3, one_vote_per_sample=seed != 2)
     got = jit_select(pts, heat, direction, mask, num_grippers, cfg)
     want_v, want_c, _ = np_select(pts, heat, direction, mask, num_grippers, cfg)
     gv = np.asarray(got.vertex_index)[np.asarray(got.valid)]

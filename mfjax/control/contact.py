@@ -13,6 +13,10 @@ shapes so that the whole selection is one jit-compiled function:
    group whose seed lies within `group_position_threshold` in position and
    `group_direction_threshold` in direction (Euclidean distance of unit vectors);
    otherwise they start a new group (MetaFold's thresholds 0.5 and 1.0).
+   A group takes at most one candidate of each sample (`one_vote_per_sample`, the
+   default; candidates then join the nearest compatible seed): otherwise the two peaks
+   of one sample merge whenever they lie within the position threshold (about 17 cm
+   on a T-shirt, e.g. the two corners of a bottom edge), and the second contact is lost.
 3. `pick_groups`: the largest group, and for a two-gripper stage the largest other group
    whose mean lies farther than `min_separation` from the first. As in the paper, the
    output contact is the member nearest the group mean, with that member's direction;
@@ -56,9 +60,19 @@ class SelectionConfig:
     nms_min_neighbors: int = 10      # top points required within nms_radius
     group_position_threshold: float = 0.5
     group_direction_threshold: float = 1.0   # |d_i - d_j| of unit vectors (1.0 = 60°)
-    min_separation: float = 0.3      # between the two contacts of a two-gripper stage
+    # Between the two contacts' group means in a two-gripper stage. 0.3 before session 4;
+    # with one vote per sample the two contacts come from distinct NMS peaks of the
+    # samples (a sample's peaks lie > nms_radius apart), and 0.3 (about 10 cm) dropped
+    # the second corner of narrow bottom edges (held-out tuning split: start-0 hits
+    # 91.1 % -> 92.0 %).
+    min_separation: float = 0.167
     keep_radius: float = 0.2         # later steps of a stage: stay near the first grasp
     motion_fraction: float = 0.1     # "w/o MF": sample among this most-moving fraction
+    # A group takes at most one candidate of each latent sample. Without it, the two
+    # peaks of one sample (two grippers) fall into one group whenever they lie within
+    # group_position_threshold (0.5, about 17 cm on a T-shirt), e.g. the two corners of
+    # a bottom edge: one contact then sits between them and the other is lost.
+    one_vote_per_sample: bool = True
 
     @classmethod
     def for_points(cls, num_points: int) -> "SelectionConfig":
@@ -164,38 +178,57 @@ def nms(points: jax.Array, heat: jax.Array, mask: jax.Array, config: SelectionCo
 
 
 def greedy_group(positions: jax.Array, directions: jax.Array, valid: jax.Array,
-                 position_threshold: float, direction_threshold: float
-                 ) -> tuple[jax.Array, jax.Array]:
+                 position_threshold: float, direction_threshold: float,
+                 sample_id: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
     """Greedy grouping of (position, direction) entries in their given order.
 
     Entry i joins the first existing group whose seed j (an earlier entry) has
     |p_i - p_j| <= position_threshold and |d_i - d_j| <= direction_threshold; with
     none it seeds a new group. Invalid entries belong to no group.
 
+    With `sample_id`, a group takes at most one entry of each sample (one vote per
+    sample and group): entry i skips groups that already hold an earlier entry of its
+    sample, and joins the compatible group whose seed is nearest in position (not the
+    first: with two peaks per sample within the threshold of each other, "first" would
+    send whichever peak ranks first in a sample to the older group and mix the two).
+
     Args:
       positions: float [M, 3].
       directions: float [M, 3].
       valid: bool [M].
       position_threshold, direction_threshold: static floats.
+      sample_id: optional int [M], the latent sample each entry comes from.
 
     Returns:
       (label int32 [M]: the seed index of each entry's group, M for invalid entries;
        size int32 [M]: the number of members of the group seeded at j, 0 if j is no seed).
     """
     m = positions.shape[0]
-    compat = ((geometry.pairwise_sq_dists(positions, positions) <= position_threshold ** 2)
+    d2 = geometry.pairwise_sq_dists(positions, positions)
+    compat = ((d2 <= position_threshold ** 2)
               & (geometry.pairwise_sq_dists(directions, directions) <= direction_threshold ** 2)
               & valid[:, None] & valid[None, :])
     order = jnp.arange(m)
+    if sample_id is None:
+        def body(i, is_seed):
+            joins = jnp.any(compat[i] & is_seed & (order < i))
+            return is_seed.at[i].set(valid[i] & ~joins)
 
-    def body(i, is_seed):
-        joins = jnp.any(compat[i] & is_seed & (order < i))
-        return is_seed.at[i].set(valid[i] & ~joins)
+        is_seed = jax.lax.fori_loop(0, m, body, jnp.zeros((m,), bool))
+        # The first compatible seed; for a seed that is itself (no earlier one is
+        # compatible).
+        cand = compat & is_seed[None, :] & (order[None, :] <= order[:, None])
+        label = jnp.where(valid & jnp.any(cand, axis=1), jnp.argmax(cand, axis=1), m)
+    else:
+        def body(i, label):
+            # Groups already holding an earlier entry of this sample are closed to i.
+            same = (sample_id == sample_id[i]) & (order < i)
+            closed = jnp.zeros((m + 1,), bool).at[jnp.where(same, label, m)].set(True)[:m]
+            cand = compat[i] & (label == order) & (order < i) & ~closed
+            li = jnp.where(jnp.any(cand), jnp.argmin(jnp.where(cand, d2[i], jnp.inf)), i)
+            return label.at[i].set(jnp.where(valid[i], li, m))
 
-    is_seed = jax.lax.fori_loop(0, m, body, jnp.zeros((m,), bool))
-    # The first compatible seed; for a seed that is itself (no earlier one is compatible).
-    cand = compat & is_seed[None, :] & (order[None, :] <= order[:, None])
-    label = jnp.where(valid & jnp.any(cand, axis=1), jnp.argmax(cand, axis=1), m)
+        label = jax.lax.fori_loop(0, m, body, jnp.full((m,), m, jnp.int32))
     label = label.astype(jnp.int32)
     size = jax.ops.segment_sum(valid.astype(jnp.int32), label, num_segments=m + 1)[:m]
     return label, size
@@ -271,20 +304,30 @@ def select_from_predictions(points: jax.Array, heat: jax.Array, direction: jax.A
             f"select_from_predictions: shapes points {points.shape}, heat {heat.shape}, "
             f"direction {direction.shape}, region_mask {region_mask.shape} disagree "
             f"(want [N,3], [S,N], [S,N,3], [N])")
-    pts_n, centre, scale = geometry.normalize_cloud(points)
-    idx, ok = jax.vmap(lambda h: nms(pts_n, h, region_mask, config, num_grippers))(heat)
-    safe = jnp.maximum(idx, 0)
+    pts_n, centre, scale, safe, ok = _peaks(points, heat, region_mask, num_grippers, config)
     dirs = jnp.take_along_axis(direction, safe[:, :, None], axis=1)  # [S, G, 3]
     return _group_and_pick(points, pts_n, centre, scale, safe.reshape(-1),
                            dirs.reshape(-1, 3), ok.reshape(-1), num_grippers, config)
 
 
+def _peaks(points, heat, region_mask, num_grippers, config):
+    """NMS of every sample: (normalised points, centre, scale, peak indices [S, G]
+    clipped to >= 0, valid [S, G])."""
+    pts_n, centre, scale = geometry.normalize_cloud(points)
+    idx, ok = jax.vmap(lambda h: nms(pts_n, h, region_mask, config, num_grippers))(heat)
+    return pts_n, centre, scale, jnp.maximum(idx, 0), ok
+
+
 def _group_and_pick(points, pts_n, centre, scale, point_index, dirs, ok, num_grippers,
                     config):
+    """point_index, dirs, ok: the S * G candidates, sample-major ([S, G] flattened)."""
     dirs = geometry.safe_normalize(dirs)
     pos = pts_n[point_index]
+    sample_id = None
+    if config.one_vote_per_sample:
+        sample_id = jnp.arange(point_index.shape[0], dtype=jnp.int32) // num_grippers
     label, size = greedy_group(pos, dirs, ok, config.group_position_threshold,
-                               config.group_direction_threshold)
+                               config.group_direction_threshold, sample_id)
     pick = pick_groups(pos, dirs, point_index, label, size, num_grippers,
                        config.min_separation)
     entry = jnp.maximum(pick["entry"], 0)
@@ -313,6 +356,10 @@ def select_contacts(params: Any, config: ContactConfig, points: jax.Array,
 
     The condition (PointNet++ features of P and P' - P) is computed once; the decoder
     runs for `num_samples` latents drawn with `jax.random.split(key, num_samples)`.
+    Only the heatmaps are decoded at every point (`contact_cvae.ensemble_heat`); the
+    directions only at each sample's NMS peaks (`contact_cvae.directions_at`), the
+    only places the selection reads them. The result equals `select_from_predictions`
+    on the full `contact_cvae.ensemble` up to float rounding (tested).
 
     Args:
       params: contact-model parameters; config: its `ContactConfig` (static).
@@ -328,11 +375,19 @@ def select_contacts(params: Any, config: ContactConfig, points: jax.Array,
     Returns:
       `Contacts` in world units.
     """
+    _check_grippers(num_grippers)
+    n = points.shape[0]
+    if target_points.shape != points.shape or region_mask.shape != (n,):
+        raise ValueError(
+            f"select_contacts: shapes points {points.shape}, target_points "
+            f"{target_points.shape}, region_mask {region_mask.shape} disagree")
     inputs = contact_cvae.prepare_inputs(points, target_points, config)
     keys = jax.random.split(key, num_samples)
-    heat, direction = contact_cvae.ensemble(params, config, inputs, keys)
-    return select_from_predictions(points, heat, direction, region_mask, num_grippers,
-                                   selection)
+    heat, af, bz = contact_cvae.ensemble_heat(params, config, inputs, keys)
+    pts_n, centre, scale, idx, ok = _peaks(points, heat, region_mask, num_grippers, selection)
+    dirs = contact_cvae.directions_at(params, config, af, bz, idx)  # [S, G, 3]
+    return _group_and_pick(points, pts_n, centre, scale, idx.reshape(-1),
+                           dirs.reshape(-1, 3), ok.reshape(-1), num_grippers, selection)
 
 
 def select_without_model(points: jax.Array, target_points: jax.Array, key: jax.Array,

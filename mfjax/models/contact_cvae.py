@@ -338,10 +338,7 @@ def ensemble(params: Any, config: ContactConfig, inputs: ContactInputs, keys: ja
     bz = model.apply(v, z, method=ContactCVAE.latent_part)  # [S, H]
     decode = jax.vmap(lambda b: model.apply(v, af, b, method=ContactCVAE.head))
     s = bz.shape[0]
-    chunk = config.ensemble_chunk or (16 if jax.default_backend() == "cpu" else s)
-    c = min(chunk, s)
-    if s % c:
-        c = 1 if s < 2 else max(d for d in range(1, c + 1) if s % d == 0)
+    c = _chunk_size(config, s)
     if c == s:
         logit, d = decode(bz)
     else:
@@ -350,6 +347,76 @@ def ensemble(params: Any, config: ContactConfig, inputs: ContactInputs, keys: ja
         logit, d = jax.lax.map(decode, bz.reshape(s // c, c, bz.shape[-1]))
         logit, d = logit.reshape(s, -1), d.reshape(s, -1, 3)
     return jax.nn.sigmoid(logit), d
+
+
+def _chunk_size(config: ContactConfig, s: int) -> int:
+    """Samples per vmapped chunk of the ensemble decoder (a divisor of s)."""
+    chunk = config.ensemble_chunk or (16 if jax.default_backend() == "cpu" else s)
+    c = min(chunk, s)
+    if s % c:
+        c = 1 if s < 2 else max(d for d in range(1, c + 1) if s % d == 0)
+    return c
+
+
+def _heat_logit(params: Any, config: ContactConfig, af: jax.Array, bz: jax.Array) -> jax.Array:
+    """The heat column of `ContactCVAE.head` alone: float [N] from af [N, H], bz [H]."""
+    h = jax.nn.relu(af + bz[None, :])
+    if config.decoder_hidden2 > 0:
+        dh = params["dec_h"]
+        h = jax.nn.relu(h @ dh["kernel"] + dh["bias"])
+    out = params["dec_out"]
+    return h @ out["kernel"][:, 0] + out["bias"][0]
+
+
+def ensemble_heat(params: Any, config: ContactConfig, inputs: ContactInputs, keys: jax.Array
+                  ) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """The heatmaps of S latent samples, without the direction maps (the selection needs
+    directions only at a few peaks: `directions_at`).
+
+    Same latents and condition as `ensemble`; per (sample, point) only the heat column
+    of the output layer runs, a quarter of the output work and no [S, N, 3] buffer.
+
+    Args:
+      params, config, inputs: as `ensemble`.
+      keys: [S] PRNG keys (one per sample).
+
+    Returns:
+      (heat float32 [S, N] in [0, 1] (equal to `ensemble`'s up to float rounding),
+       af float32 [N, H] and bz float32 [S, H], the two parts of the decoder's first
+       layer, for `directions_at`).
+    """
+    model = ContactCVAE(config)
+    v = {"params": params}
+    f = model.apply(v, inputs, jax.random.PRNGKey(_FPS_KEY_SEED), method=ContactCVAE.condition)
+    af = model.apply(v, f, method=ContactCVAE.point_part)
+    z = jax.vmap(lambda k: jax.random.normal(k, (config.latent_dim,)))(keys)
+    bz = model.apply(v, z, method=ContactCVAE.latent_part)  # [S, H]
+    s = bz.shape[0]
+    c = _chunk_size(config, s)
+    decode = jax.vmap(lambda b: _heat_logit(params, config, af, b))
+    if c == s:
+        logit = decode(bz)
+    else:
+        logit = jax.lax.map(decode, bz.reshape(s // c, c, bz.shape[-1])).reshape(s, -1)
+    return jax.nn.sigmoid(logit), af, bz
+
+
+def directions_at(params: Any, config: ContactConfig, af: jax.Array, bz: jax.Array,
+                  point_index: jax.Array) -> jax.Array:
+    """Sample s's predicted unit direction at the points `point_index[s]`.
+
+    Args:
+      af: float [N, H], bz: float [S, H] (from `ensemble_heat`).
+      point_index: int32 [S, G], indices into the cloud (clipped to be valid).
+
+    Returns:
+      float32 [S, G, 3], equal to `ensemble(...)[1]` gathered at `point_index` (up to
+      float rounding).
+    """
+    model = ContactCVAE(config)
+    v = {"params": params}
+    idx = jnp.clip(point_index, 0, af.shape[0] - 1)
+    return jax.vmap(lambda i, b: model.apply(v, af[i], b, method=ContactCVAE.head)[1])(idx, bz)
 
 
 def sample_one(params: Any, config: ContactConfig, inputs: ContactInputs, key: jax.Array
