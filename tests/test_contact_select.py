@@ -149,6 +149,22 @@ def test_nms_matches_numpy(jit_nms, seed):
     assert want_v.sum() >= 1  # the test exercises real peaks
 
 
+def test_neighbour_counts_loop_equals_matrix():
+    """The CPU's loop and the accelerators' [k, k] matrix give the same NMS counts
+    (batched as under the ensemble's vmap; far-away padding slots included)."""
+    rng = np.random.default_rng(3)
+    p = rng.uniform(-1, 1, (6, 205, 3)).astype(np.float32)
+    p[:, -7:] = 1e4 * (1.0 + np.arange(198, 205, dtype=np.float32))[:, None]
+    f = jax.jit(jax.vmap(ct._neighbour_counts, (0, None, None)), static_argnums=(1, 2))
+    a, b = f(p, 0.3, True), f(p, 0.3, False)
+    np.testing.assert_array_equal(np.asarray(a[0]), np.asarray(b[0]))
+    np.testing.assert_array_equal(np.asarray(a[1]), np.asarray(b[1]))
+    d = np.sqrt(((p[0][:, None] - p[0][None]) ** 2).sum(-1)) <= 0.3
+    np.testing.assert_array_equal(np.asarray(a[0][0]), d.sum(1) - 1)
+    np.testing.assert_array_equal(np.asarray(a[1][0]), np.tril(d, -1).sum(1))
+    assert 0 < float(a[1][0].mean()) < 10  # both numbers are exercised
+
+
 def test_nms_min_neighbors_rejects_isolated_spike(jit_nms):
     rng = np.random.default_rng(7)
     pts = random_cloud(rng, 300)

@@ -144,21 +144,10 @@ def nms(points: jax.Array, heat: jax.Array, mask: jax.Array, config: SelectionCo
     # they are nobody's neighbour.
     far = 1e4 * (1.0 + jnp.arange(k, dtype=points.dtype))[:, None]
     p = jnp.where(top_ok[:, None], points[top_idx], far)
-    d2 = geometry.pairwise_sq_dists_fast(p, p)
     # Sorted descending, so an earlier neighbour has at least this heat: a point is the
     # local maximum when no earlier top point is near it (ties go to the earlier one).
-    # One weighted sum gives both numbers: sum_j near_ij * (1 + (k+1) [j < i]) =
-    # (neighbours incl. itself) + (k+1) * (earlier neighbours); exact in float32 for
-    # k < 4096. (Measured: 4x faster on the CPU than two boolean reductions.)
-    if k < 4096:
-        w = 1.0 + (k + 1.0) * jnp.tril(jnp.ones((k, k), jnp.float32), -1)
-        tot = jnp.sum(jnp.where(d2 <= config.nms_radius ** 2, w, 0.0), axis=1)
-        n_earlier = jnp.floor(tot / (k + 1.0))
-        count = tot - (k + 1.0) * n_earlier - 1.0
-    else:
-        near = d2 <= config.nms_radius ** 2
-        count = jnp.sum(near, axis=1) - 1.0
-        n_earlier = jnp.sum(near & jnp.tril(jnp.ones((k, k), bool), -1), axis=1)
+    count, n_earlier = _neighbour_counts(p, config.nms_radius,
+                                         loop=jax.default_backend() == "cpu")
     is_max = n_earlier == 0
     keep = top_ok & is_max & (count >= config.nms_min_neighbors)
     cap = min(capacity, k)
@@ -175,6 +164,43 @@ def nms(points: jax.Array, heat: jax.Array, mask: jax.Array, config: SelectionCo
         idx = jnp.concatenate([idx, jnp.full((pad,), -1, jnp.int32)])
         ok = jnp.concatenate([ok, jnp.zeros((pad,), bool)])
     return idx, ok
+
+
+def _neighbour_counts(p: jax.Array, radius: float, loop: bool) -> tuple[jax.Array, jax.Array]:
+    """For k ranked points p [k, 3]: (other points within `radius` of each, float [k];
+    earlier-ranked points within `radius`, float [k]). Two equal ways (tested):
+
+    loop=True (the CPU's): one point j at a time into [k] counters, difference-form
+    distances on x, y, z as separate arrays; under the ensemble's vmap the body works on
+    [S, k] arrays that stay in cache instead of [S, k, k] distance and weight tensors
+    (2-core CPU, S = 160, k = 205: NMS 20.5 -> 13.2 ms of CPU time).
+    loop=False: one [k, k] matrix (a single fused pass on accelerators).
+    """
+    k = p.shape[0]
+    r2 = radius ** 2
+    if loop:
+        rank = jnp.arange(k)
+        x, y, z = p[:, 0], p[:, 1], p[:, 2]
+
+        def add(j, carry):
+            cnt, earlier = carry
+            near = (x - x[j]) ** 2 + (y - y[j]) ** 2 + (z - z[j]) ** 2 <= r2
+            return cnt + near, earlier + (near & (rank > j))
+
+        zero = jnp.zeros((k,), jnp.int32)
+        count, n_earlier = jax.lax.fori_loop(0, k, add, (zero, zero), unroll=8)
+        return (count - 1).astype(jnp.float32), n_earlier.astype(jnp.float32)
+    near = geometry.pairwise_sq_dists(p, p) <= r2
+    if k < 4096:
+        # One weighted sum gives both numbers: sum_j near_ij * (1 + (k+1) [j < i]) =
+        # (neighbours incl. itself) + (k+1) * (earlier neighbours); exact in float32 for
+        # k < 4096. (Measured: 4x faster on the CPU than two boolean reductions.)
+        w = 1.0 + (k + 1.0) * jnp.tril(jnp.ones((k, k), jnp.float32), -1)
+        tot = jnp.sum(jnp.where(near, w, 0.0), axis=1)
+        n_earlier = jnp.floor(tot / (k + 1.0))
+        return tot - (k + 1.0) * n_earlier - 1.0, n_earlier
+    count = jnp.sum(near, axis=1) - 1.0
+    return count, jnp.sum(near & jnp.tril(jnp.ones((k, k), bool), -1), axis=1).astype(jnp.float32)
 
 
 def greedy_group(positions: jax.Array, directions: jax.Array, valid: jax.Array,

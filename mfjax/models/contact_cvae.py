@@ -392,6 +392,22 @@ def ensemble_heat(params: Any, config: ContactConfig, inputs: ContactInputs, key
     z = jax.vmap(lambda k: jax.random.normal(k, (config.latent_dim,)))(keys)
     bz = model.apply(v, z, method=ContactCVAE.latent_part)  # [S, H]
     s = bz.shape[0]
+    if config.decoder_hidden2 == 0 and jax.default_backend() == "cpu":
+        # logit[s, n] = b + sum_h w_h relu(af[n, h] + bz[s, h]), one h at a time into an
+        # [S, N] accumulator that stays in cache: one fused pass per h instead of an
+        # [S, N, H] hidden tensor and a mat-vec (measured on the 2-core CPU, S = 160,
+        # N = 2048, H = 128: 4 ms instead of 29 ms; the sum runs in another order, so
+        # the heat equals the other path's to float rounding).
+        out = params["dec_out"]
+        w, b0 = jnp.asarray(out["kernel"])[:, 0], jnp.asarray(out["bias"])[0]
+        af_t, bz_t = af.T, bz.T
+
+        def add(h, acc):
+            return acc + w[h] * jax.nn.relu(af_t[h][None, :] + bz_t[h][:, None])
+
+        logit = jax.lax.fori_loop(0, af.shape[1], add,
+                                  jnp.full((s, af.shape[0]), b0, af.dtype), unroll=8)
+        return jax.nn.sigmoid(logit), af, bz
     c = _chunk_size(config, s)
     decode = jax.vmap(lambda b: _heat_logit(params, config, af, b))
     if c == s:
