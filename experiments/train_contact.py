@@ -15,6 +15,7 @@ model and for the "w/o MF" ablation.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -45,6 +46,9 @@ def parse_args(argv=None):
     p.add_argument("--num-points", type=int, default=2048, help="points per synthetic cloud")
     p.add_argument("--horizon", type=int, default=10, help="frames from P to P'")
     p.add_argument("--eval-samples", type=int, default=160)
+    p.add_argument("--eval-starts", default="0,10",
+                   help="segment start frames scored (0: where the closed loop chooses its "
+                        "contacts; 10: mid-fold); eval.json also reports each alone")
     p.add_argument("--nms-min-neighbors", type=int,
                    help="default: 10 (MetaFold) scaled by num_points / 2048")
     return p.parse_args(argv)
@@ -109,11 +113,13 @@ def main(argv=None) -> int:
     res = {}
     for name, abl in (("model", False), ("without_mf", True)):
         res[name] = tr.evaluate(params, mc, records=test_recs, split=args.eval_split,
+                                starts=[int(x) for x in args.eval_starts.split(",") if x],
                                 num_samples=args.eval_samples, selection=sel,
                                 max_records=args.eval_max_records, ablation=abl)
-    res["selection"] = {"nms_min_neighbors": sel.nms_min_neighbors}
+    res["selection"] = dataclasses.asdict(sel)
     (workdir / "eval.json").write_text(json.dumps(res, indent=2))
-    print(json.dumps({k: res[k]["overall"] for k in ("model", "without_mf")}))
+    print(json.dumps({k: {"overall": res[k]["overall"], "by_start": res[k]["by_start"]}
+                      for k in ("model", "without_mf")}))
     return 0
 
 

@@ -40,3 +40,12 @@ def test_tiny_model_learns_synthetic_contacts(tmp_path):
     assert m["hit_rate"] >= 0.3, m
     assert m["hit_rate"] >= a["hit_rate"] + 0.25, (m, a)
     assert m["median_cos"] >= 0.75, m
+    # Each start alone, and their segments add up.
+    assert set(res["by_start"]) == {"0", "10"}
+    assert sum(v["segments"] for v in res["by_start"].values()) == m["segments"]
+    # max_records: evenly spaced over the split, not its first records.
+    sub = tr.evaluate(state.params, cfg, records=test, num_samples=32, selection=sel,
+                      batch_size=8, max_records=4)
+    want = np.linspace(0, 15, 4).round().astype(int)
+    assert sub["num_records"] == 4 and sub["overall"]["segments"] == 8
+    assert set(sub["by_task"]) == {str(t) for t in test["task_id"][want]}

@@ -221,5 +221,5 @@ def test_benchmark_ensemble_reports(setup):
     cfg, params, _ = setup
     r = ct.benchmark_ensemble(num_samples=8, num_points=N, repeats=2, params=params, config=cfg)
     assert r["what"] == "ensemble" and r["num_samples"] == 8 and r["num_points"] == N
-    assert 0 < r["ms_min"] <= r["ms"] and 0 < r["network_ms"]
+    assert 0 < r["ms_min"] <= r["ms"] and 0 < r["network_ms"] and r["cpu_ms"] > 0
     json.dumps(r)

@@ -492,9 +492,11 @@ def benchmark_ensemble(num_samples: int = 160, num_points: int = 2048, repeats: 
     """Latency of `select_contacts` (ensemble + selection) on a synthetic cloud.
 
     Compiles once (timed apart), then reports the median and minimum of `repeats`
-    blocked calls, and the network part alone (`contact_cvae.ensemble` on prepared
-    inputs). Returns a JSON-able dict with "what": "ensemble" and "ms" (the median of
-    the whole call) for `experiments.bench_models`.
+    blocked calls, the median process CPU time of a call ("cpu_ms", all threads; steadier
+    than wall time on a shared machine), and the network part alone
+    (`contact_cvae.ensemble_heat` on prepared inputs, what `select_contacts` runs).
+    Returns a JSON-able dict with "what": "ensemble" and "ms" (the median of the whole
+    call) for `experiments.bench_models`.
     """
     import time
 
@@ -518,26 +520,29 @@ def benchmark_ensemble(num_samples: int = 160, num_points: int = 2048, repeats: 
         return select_contacts(params, config, p, t, k, num_grippers, m, num_samples)
 
     def network(params, inputs, keys):
-        return contact_cvae.ensemble(params, config, inputs, keys)
+        return contact_cvae.ensemble_heat(params, config, inputs, keys)[0]
 
     def timed(fn, *args):
         t0 = time.perf_counter()
         compiled = jax.jit(fn).lower(*args).compile()
         compile_s = time.perf_counter() - t0
         jax.block_until_ready(compiled(*args))
-        ts = []
+        ts, cs = [], []
         for _ in range(repeats):
-            t0 = time.perf_counter()
+            c0, t0 = time.process_time(), time.perf_counter()
             jax.block_until_ready(compiled(*args))
             ts.append(time.perf_counter() - t0)
-        return compile_s, 1e3 * float(np.median(ts)), 1e3 * float(np.min(ts))
+            cs.append(time.process_time() - c0)
+        return (compile_s, 1e3 * float(np.median(ts)), 1e3 * float(np.min(ts)),
+                1e3 * float(np.median(cs)))
 
-    c_s, ms, ms_min = timed(whole, params, pts, tgt, mask, key)
+    c_s, ms, ms_min, cpu_ms = timed(whole, params, pts, tgt, mask, key)
     inputs = jax.jit(lambda p, t: contact_cvae.prepare_inputs(p, t, config))(pts, tgt)
     keys = jax.random.split(key, num_samples)
-    _, net_ms, net_min = timed(network, params, inputs, keys)
+    _, net_ms, net_min, _ = timed(network, params, inputs, keys)
     dev = jax.devices()[0]
-    return {"what": "ensemble", "ms": ms, "ms_min": ms_min, "network_ms": net_ms,
+    return {"what": "ensemble", "ms": ms, "ms_min": ms_min, "cpu_ms": cpu_ms,
+            "network_ms": net_ms,
             "network_ms_min": net_min, "compile_s": c_s, "num_samples": num_samples,
             "num_points": num_points, "num_params": contact_cvae.num_params(params),
             "device": dev.device_kind, "platform": dev.platform, "repeats": repeats}

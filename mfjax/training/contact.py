@@ -337,17 +337,28 @@ def evaluate(params, config: cc.ContactConfig, data_root: str | Path | None = No
     For every record, start s in `starts` and its segment end min(s + horizon, F - 1),
     the selection gets P = frame s, P' = frame end, num_grippers = the record's active
     grippers, and an all-True region mask. Returns {"overall": {...}, "by_category":
-    {...}, "by_task": {...}} with `hit_rate` (a contact within `hit_radius` metres of the
-    gripper's position at s), `aligned_rate` (cosine >= `min_cos` with the gripper's
-    motion, over grippers that move), `both_rate` (hit and aligned), median distance
-    and cosine, and counts (per active gripper).
+    {...}, "by_task": {...}, "by_start": {...}} with `hit_rate` (a contact within
+    `hit_radius` metres of the gripper's position at s), `aligned_rate` (cosine >=
+    `min_cos` with the gripper's motion, over grippers that move), `both_rate` (hit and
+    aligned), median distance and cosine, and counts (per active gripper).
+
+    Start 0 is where the closed loop chooses its contacts (later re-plans keep the held
+    points); start 10 is mid-fold (the cloth lifted, the grippers in the air).
+
+    `max_records` takes that many records evenly spaced over the split (the split is
+    ordered by category: its first 300 of 424 records held no pants at all).
     """
     if records is None:
         records = _load_records(data_root, split)
     traj, paths, active = records["traj"], records["paths"], records["active"]
-    n = traj.shape[0] if max_records is None else min(traj.shape[0], int(max_records))
+    total = traj.shape[0]
+    if max_records is None or int(max_records) >= total:
+        chosen = np.arange(total)
+    else:
+        chosen = np.unique(np.linspace(0, total - 1, int(max_records)).round().astype(int))
+    n = len(chosen)
     f = traj.shape[1]
-    rows = [(i, s) for i in range(n) for s in starts if s < f - 1]
+    rows = [(int(i), s) for i in chosen for s in starts if s < f - 1]
     row_id = {r: j for j, r in enumerate(rows)}
     out = {k: [] for k in ("dist", "cos", "active", "moving", "row")}
     for ng in (1, 2):
@@ -382,6 +393,7 @@ def evaluate(params, config: cc.ContactConfig, data_root: str | Path | None = No
         if "category" in records else np.array(["?"] * len(out["row"]))
     tasks = np.array([str(records["task_id"][r[0]]) for r in out["row"]]) \
         if "task_id" in records else cats
+    row_start = np.array([r[1] for r in out["row"]], int)
 
     def summary(rmask):
         a = act & rmask[:, None]
@@ -401,7 +413,8 @@ def evaluate(params, config: cc.ContactConfig, data_root: str | Path | None = No
             "horizon": horizon, "num_samples": num_samples, "hit_radius_m": hit_radius,
             "min_cos": min_cos, "overall": summary(allm),
             "by_category": {c: summary(cats == c) for c in sorted(set(cats.tolist()))},
-            "by_task": {t: summary(tasks == t) for t in sorted(set(tasks.tolist()))}}
+            "by_task": {t: summary(tasks == t) for t in sorted(set(tasks.tolist()))},
+            "by_start": {str(s): summary(row_start == s) for s in sorted(set(row_start.tolist()))}}
 
 
 def records_from_list(recs: list[dict[str, Any]]) -> dict[str, np.ndarray]:
