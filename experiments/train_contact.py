@@ -45,6 +45,9 @@ def parse_args(argv=None):
                         "instead of --data; a fifth as many, other seed, are the test set")
     p.add_argument("--num-points", type=int, default=2048, help="points per synthetic cloud")
     p.add_argument("--horizon", type=int, default=10, help="frames from P to P'")
+    p.add_argument("--start0-prob", type=float, default=0.0,
+                   help="probability that a training segment starts at frame 0 (where the "
+                        "closed loop chooses contacts); otherwise uniform")
     p.add_argument("--eval-samples", type=int, default=160)
     p.add_argument("--eval-starts", default="0,10",
                    help="segment start frames scored (0: where the closed loop chooses its "
@@ -98,7 +101,8 @@ def main(argv=None) -> int:
             steps=args.steps, batch_size=args.batch_size, lr=args.lr,
             warmup_steps=args.warmup_steps, decay=args.decay, weight_decay=args.weight_decay,
             clip_norm=args.clip_norm, seed=args.seed, save_every=args.save_every,
-            log_every=args.log_every, horizon=args.horizon, rotation_deg=args.rotation_deg)
+            log_every=args.log_every, horizon=args.horizon, rotation_deg=args.rotation_deg,
+            start0_prob=args.start0_prob)
         limit = None if args.max_minutes is None else 60.0 * args.max_minutes
         state = tr.train(args.data, workdir, mc, tc, records=train_recs,
                          progress=not args.no_progress, time_limit_s=limit)

@@ -170,6 +170,26 @@ def test_save_load_roundtrip(setup, tmp_path):
         cc.ContactConfig.from_dict({"nope": 1})
 
 
+def test_sample_segment_start0_prob(setup):
+    """start0_prob = 1: every segment starts at frame 0; 0.5: about half of them."""
+    _, _, rec = setup
+    traj, paths = jnp.asarray(rec["trajectory"]), jnp.asarray(rec["grasp_paths"])
+    act = jnp.asarray(rec["grasp_active"])
+    keys = jax.random.split(jax.random.key(0), 200)
+
+    def starts(p0):
+        tc = tr.ContactTrainConfig(start0_prob=p0, rotation_deg=0.0, height_scale=(1.0, 1.0))
+        seg = jax.jit(jax.vmap(lambda k: tr.sample_segment(traj, paths, act, k, tc)))(keys)
+        at0 = np.all(np.asarray(seg["points"]) == np.asarray(traj[0])[None], axis=(1, 2))
+        return at0.mean()
+
+    assert starts(1.0) == 1.0
+    assert 0.35 < starts(0.5) < 0.65
+    assert starts(0.0) < 0.2
+    with pytest.raises(ValueError, match="start0_prob"):
+        tr.ContactTrainConfig(start0_prob=1.5)
+
+
 def test_score_contacts_matching():
     grasp = np.array([[[0.0, 0, 0], [1.0, 0, 0]]])
     motion = np.array([[[0.0, 1, 0], [0.0, 1, 0]]])

@@ -6,7 +6,7 @@ every random choice of step t comes from `fold_in(fold_in(key(seed), t), i)`, so
 resumed run repeats an uninterrupted one and D devices (batch sharded) equal one.
 
 A training sample is one segment of a record: start frame s uniform in
-[0, F - 2], end e = min(s + horizon, F - 1) (the closed loop feeds the observation and
+[0, F - 2] (or 0 with probability `start0_prob`), end e = min(s + horizon, F - 1) (the closed loop feeds the observation and
 the trajectory model's frame `horizon` = 10 steps ahead; near the stage end the segment
 runs to the last frame). P = trajectory[s], P' = trajectory[e], the oracle grasp
 points = the gripper positions at s, their motion = path[e] - path[s]. Augmentation:
@@ -66,6 +66,15 @@ class ContactTrainConfig(JsonConfig):
     rotation_deg: float = 30.0
     height_scale: tuple[float, float] = (0.9, 1.1)
     min_motion: float = 1e-3   # metres; segments whose grippers move less carry no direction
+    # Probability that a segment starts at frame 0, the state where the closed loop
+    # chooses its contacts (later re-plans keep the held points); otherwise uniform.
+    # 0 = uniform over [0, F - 2] (1 segment in F - 1 starts at 0).
+    start0_prob: float = 0.0
+
+    def __post_init__(self):
+        if not 0.0 <= self.start0_prob <= 1.0:
+            raise ValueError(f"ContactTrainConfig.start0_prob must be in [0, 1], got "
+                             f"{self.start0_prob}")
 
 
 # --------------------------------------------------------------------------- samples
@@ -84,6 +93,9 @@ def sample_segment(traj: jax.Array, paths: jax.Array, active: jax.Array, key: ja
     f = traj.shape[0]
     k_s, k_r, k_h = jax.random.split(key, 3)
     start = jax.random.randint(k_s, (), 0, f - 1)
+    if tc.start0_prob > 0:
+        k_0 = jax.random.fold_in(k_s, 1)
+        start = jnp.where(jax.random.uniform(k_0) < tc.start0_prob, 0, start)
     end = jnp.minimum(start + tc.horizon, f - 1)
     seg = cc.segment_from_record(traj, paths, active, start, end)
     moving = jnp.linalg.norm(seg["grasp_motion"], axis=-1) >= tc.min_motion
