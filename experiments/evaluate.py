@@ -166,6 +166,13 @@ def stage_table(planner, garments, category, task_ids, oracle, encoder, args, ep
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    cats = [c for c in args.categories.split(",") if c]
+    bad = [c for c in cats if c not in CATS]
+    if bad or not cats:
+        raise SystemExit(f"evaluate: unknown --categories {bad or args.categories!r}; "
+                         f"choose from {', '.join(CATS)}")
+    if args.garments is not None and args.garments < 1:
+        raise SystemExit(f"evaluate: --garments must be >= 1, got {args.garments}")
     from mfjax import metrics, render
     from mfjax.control import episode
     from mfjax.control.closed_loop import LoopConfig
@@ -183,7 +190,6 @@ def main(argv=None) -> int:
         text_encoder = None
         print(f"Table II skipped: {e}", file=sys.stderr)
 
-    cats = [c for c in args.categories.split(",") if c]
     n = args.garments or (2 if args.quick else 50)
     os.makedirs(args.out, exist_ok=True)
     planner = episode.load_planner(args.cvae, args.contact)

@@ -1,0 +1,89 @@
+"""`python -m experiments.evaluate --quick` end to end, at the smallest size that still
+fills every table of a quick run: one no-sleeve garment (one stage) at resolution 300,
+the shipped checkpoints. Checks the files, the tables' internal consistency (a table's
+rates are the means of its episodes; Table II reuses Table I's episode when the phrasing
+matches the default plan) and that Table V's executed stage is nearer the ground truth
+than the unmoved garment."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+
+import numpy as np
+import pytest
+
+from experiments import evaluate
+from mfjax import metrics
+
+CAT = "no-sleeve"
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("evaluate"))
+    rc = evaluate.main(["--quick", "--out", out, "--categories", CAT, "--garments", "1",
+                        "--resolution", "300"])
+    return rc, out
+
+
+def read_csv(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_writes_every_table(quick_run):
+    rc, out = quick_run
+    assert rc == 0
+    for name in ("tables.md", "table1.csv", "table3.csv", "table5.csv", "episodes.jsonl",
+                 "final_states.png"):
+        assert os.path.getsize(os.path.join(out, name)) > 0, name
+    text = open(os.path.join(out, "tables.md")).read()
+    th = metrics.SUCCESS_THRESHOLDS[CAT]
+    # Success rates are printed with the thresholds they were judged by.
+    assert f"rect ≥ {th['min_rectangularity']}, area ≤ {th['max_area_ratio']}" in text
+    for title in ("Table I", "Table III", "Table V"):
+        assert title in text
+
+
+def test_tables_are_the_means_of_their_episodes(quick_run):
+    _, out = quick_run
+    eps = [json.loads(line) for line in open(os.path.join(out, "episodes.jsonl"))]
+    t1 = {r["set"]: r for r in read_csv(os.path.join(out, "table1.csv"))}
+    assert {"oracle (heuristic)", "held-out garments", "zero-shot (out-of-range shapes)"} <= set(t1)
+    held = [e for e in eps if e["table"] == "I-held-out"]
+    assert len(held) == 1
+    for key in ("rectangularity", "area_ratio", "success"):
+        assert float(t1["held-out garments"][key]) == pytest.approx(
+            np.mean([float(e[key]) for e in held]), abs=1e-9)
+    e = held[0]
+    assert 0.0 < e["rectangularity"] <= 1.0 and 0.0 < e["area_ratio"] < 1.5
+    assert e["success"] == (e["rectangularity"] >= e["thresholds"]["min_rectangularity"]
+                            and e["area_ratio"] <= e["thresholds"]["max_area_ratio"])
+    assert 0.0 <= e["iou"] <= 1.0
+    t3 = {r["method"] for r in read_csv(os.path.join(out, "table3.csv"))}
+    assert t3 == {"Ours (re-plan every 10 frames)", "Ours w/o closed loop"}
+    t2_path = os.path.join(out, "table2.csv")
+    if os.path.exists(t2_path):  # needs the sentence encoder
+        for r in read_csv(t2_path):
+            if int(r["matched_default_plan"]) == 1:
+                assert float(r["rectangularity"]) == pytest.approx(e["rectangularity"])
+
+
+def test_executed_stage_is_nearer_the_truth_than_the_still_garment(quick_run):
+    _, out = quick_run
+    (row,) = read_csv(os.path.join(out, "table5.csv"))
+    assert row["stage"] == f"{CAT}/bottom-up" and int(row["n"]) == 1
+    vals = {k: float(v) for k, v in row.items() if k.startswith(("plan_", "exec_", "still_"))}
+    assert all(np.isfinite(v) and v >= 0 for v in vals.values()), vals
+    # The bottom-up fold moves the lower half by ~0.3 m; a working loop ends far nearer.
+    assert vals["exec_l2_final"] < 0.5 * vals["still_l2_final"]
+    assert vals["plan_l2_frame20"] < 0.5 * vals["still_l2_final"]
+
+
+def test_bad_arguments_name_the_problem():
+    with pytest.raises(SystemExit, match="unknown --categories"):
+        evaluate.main(["--quick", "--out", "/tmp/unused", "--categories", "socks"])
+    with pytest.raises(SystemExit, match="--garments must be >= 1"):
+        evaluate.main(["--quick", "--out", "/tmp/unused", "--garments", "0"])
