@@ -374,6 +374,17 @@ def _group_and_pick(points, pts_n, centre, scale, point_index, dirs, ok, num_gri
     return jax.tree_util.tree_map(lambda a: jnp.where(swap, a[::-1], a), contacts)
 
 
+def _check_shapes(name: str, points, target_points, region_mask) -> int:
+    """N of points [N, 3]; raises ValueError unless target_points is [N, 3] and
+    region_mask [N]."""
+    n = points.shape[0]
+    if target_points.shape != points.shape or region_mask.shape != (n,):
+        raise ValueError(
+            f"{name}: shapes points {points.shape}, target_points "
+            f"{target_points.shape}, region_mask {region_mask.shape} disagree")
+    return n
+
+
 def select_contacts(params: Any, config: ContactConfig, points: jax.Array,
                     target_points: jax.Array, key: jax.Array, num_grippers: int,
                     region_mask: jax.Array, num_samples: int = 160,
@@ -402,11 +413,7 @@ def select_contacts(params: Any, config: ContactConfig, points: jax.Array,
       `Contacts` in world units.
     """
     _check_grippers(num_grippers)
-    n = points.shape[0]
-    if target_points.shape != points.shape or region_mask.shape != (n,):
-        raise ValueError(
-            f"select_contacts: shapes points {points.shape}, target_points "
-            f"{target_points.shape}, region_mask {region_mask.shape} disagree")
+    _check_shapes("select_contacts", points, target_points, region_mask)
     inputs = contact_cvae.prepare_inputs(points, target_points, config)
     keys = jax.random.split(key, num_samples)
     heat, af, bz = contact_cvae.ensemble_heat(params, config, inputs, keys)
@@ -439,11 +446,7 @@ def select_without_model(points: jax.Array, target_points: jax.Array, key: jax.A
       `Contacts` in world units.
     """
     _check_grippers(num_grippers)
-    n = points.shape[0]
-    if target_points.shape != points.shape or region_mask.shape != (n,):
-        raise ValueError(
-            f"select_without_model: shapes points {points.shape}, target_points "
-            f"{target_points.shape}, region_mask {region_mask.shape} disagree")
+    n = _check_shapes("select_without_model", points, target_points, region_mask)
     pts_n, centre, scale = geometry.normalize_cloud(points)
     motion = target_points - points
     mag = jnp.where(region_mask, jnp.linalg.norm(motion, axis=-1), -jnp.inf)

@@ -314,6 +314,20 @@ def init_params(config: ContactConfig, key: jax.Array, num_points: int = 2048) -
 _FPS_KEY_SEED = 0
 
 
+def _decoder_parts(params: Any, config: ContactConfig, inputs: ContactInputs,
+                   keys: jax.Array):
+    """The two parts of the decoder's first layer, shared by the S samples: af float32
+    [N, H] (A f of the condition, computed once) and bz float32 [S, H] (B z_s, z_s drawn
+    with keys[s]); also the module and its variables."""
+    model = ContactCVAE(config)
+    v = {"params": params}
+    f = model.apply(v, inputs, jax.random.PRNGKey(_FPS_KEY_SEED), method=ContactCVAE.condition)
+    af = model.apply(v, f, method=ContactCVAE.point_part)
+    z = jax.vmap(lambda k: jax.random.normal(k, (config.latent_dim,)))(keys)
+    bz = model.apply(v, z, method=ContactCVAE.latent_part)
+    return model, v, af, bz
+
+
 def ensemble(params: Any, config: ContactConfig, inputs: ContactInputs, keys: jax.Array
              ) -> tuple[jax.Array, jax.Array]:
     """Predictions for S latent samples, computing the condition once.
@@ -330,12 +344,7 @@ def ensemble(params: Any, config: ContactConfig, inputs: ContactInputs, keys: ja
     Returns:
       (heat float32 [S, N] in [0, 1], direction float32 [S, N, 3] unit vectors).
     """
-    model = ContactCVAE(config)
-    v = {"params": params}
-    f = model.apply(v, inputs, jax.random.PRNGKey(_FPS_KEY_SEED), method=ContactCVAE.condition)
-    af = model.apply(v, f, method=ContactCVAE.point_part)
-    z = jax.vmap(lambda k: jax.random.normal(k, (config.latent_dim,)))(keys)
-    bz = model.apply(v, z, method=ContactCVAE.latent_part)  # [S, H]
+    model, v, af, bz = _decoder_parts(params, config, inputs, keys)  # bz [S, H]
     decode = jax.vmap(lambda b: model.apply(v, af, b, method=ContactCVAE.head))
     s = bz.shape[0]
     c = _chunk_size(config, s)
@@ -385,12 +394,7 @@ def ensemble_heat(params: Any, config: ContactConfig, inputs: ContactInputs, key
        af float32 [N, H] and bz float32 [S, H], the two parts of the decoder's first
        layer, for `directions_at`).
     """
-    model = ContactCVAE(config)
-    v = {"params": params}
-    f = model.apply(v, inputs, jax.random.PRNGKey(_FPS_KEY_SEED), method=ContactCVAE.condition)
-    af = model.apply(v, f, method=ContactCVAE.point_part)
-    z = jax.vmap(lambda k: jax.random.normal(k, (config.latent_dim,)))(keys)
-    bz = model.apply(v, z, method=ContactCVAE.latent_part)  # [S, H]
+    model, v, af, bz = _decoder_parts(params, config, inputs, keys)  # bz [S, H]
     s = bz.shape[0]
     if config.decoder_hidden2 == 0 and jax.default_backend() == "cpu":
         # logit[s, n] = b + sum_h w_h relu(af[n, h] + bz[s, h]), one h at a time into an
