@@ -196,12 +196,10 @@ def run_closed_loop(planner: Planner, garments: Sequence, stages: StagePlan, see
     (the observed vertex ids); with the arms also `mounts` (robot.Mount, [B, 2] bases).
     """
     model, _ = sim.build_batch(list(garments), sim_params or sim.SimParams())
-    if start_positions is None:
-        # Push apart pairs closer than the collision distance first, so the layers do not pop.
-        state = jax.jit(jax.vmap(lambda m: sim.init(m, separate_iterations=SEPARATE_ITERATIONS)))(model)
-    else:
-        x = _start_positions(garments, start_positions, np.asarray(model.rest_positions))
-        state = _init_at_fn()(model, jnp.asarray(x))
+    x = model.rest_positions if start_positions is None else jnp.asarray(
+        _start_positions(garments, start_positions, np.asarray(model.rest_positions)))
+    # Push apart pairs closer than the collision distance first, so the layers do not pop.
+    state = _init_at_fn()(model, x)
     n = planner.cvae_config.num_points
     ids = np.stack([observation_ids(g.num_vertices, n, seed + i) for i, g in enumerate(garments)])
     # Garment i's key depends on (seed, i) only, so a garment folds the same alone or in a batch.
