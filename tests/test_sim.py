@@ -182,6 +182,25 @@ def test_batch_equivalence_and_no_recompile():
   assert run._cache_size() == 1
 
 
+def test_init_batch_equals_init_per_garment_and_compiles_once():
+  from mfjax.sim import driver
+  meshes = [sim.two_layer_cloth(4, 4, 0.03, gap=0.002)[:2], sim.two_layer_cloth(5, 3, 0.03, gap=0.002)[:2]]
+  model, mask = sim.build_batch(meshes, sim.SimParams(**FAST))
+  x = np.asarray(model.rest_positions) + np.array([0.0, 0.0, 0.01], np.float32)
+  for pos in (None, x):
+    batch = sim.init_batch(model, pos, separate_iterations=3)
+    for b in range(2):
+      one = jax.tree.map(lambda a: a[b], model)
+      ref = sim.init(one, None if pos is None else pos[b], separate_iterations=3)
+      np.testing.assert_allclose(np.asarray(batch.positions[b]), np.asarray(ref.positions), atol=1e-6)
+    # Layers 2 mm apart are pushed apart to the collision distance (padding untouched).
+    assert not np.allclose(np.asarray(batch.positions), np.asarray(model.rest_positions) + (0 if pos is None else 0.01))
+  f = driver._INIT_JITTED[(3, False)]
+  n = f._cache_size()
+  sim.init_batch(model, x + 0.02, separate_iterations=3)
+  assert f._cache_size() == n
+
+
 def test_random_garments_random_grasps_stay_sane():
   rng = np.random.default_rng(1)
   meshes = []

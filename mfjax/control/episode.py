@@ -98,12 +98,6 @@ def _loop_fn(stage_grippers: tuple[int, ...], lower_half: tuple[bool, ...], conf
 
 
 @functools.lru_cache(maxsize=None)
-def _init_at_fn():
-    """jit(vmap(init at given positions, layers separated)) (compiled once per shape)."""
-    return jax.jit(jax.vmap(lambda m, x: sim.init(m, x, separate_iterations=SEPARATE_ITERATIONS)))
-
-
-@functools.lru_cache(maxsize=None)
 def default_arm():
     """The xArm6 model (`mfjax.robot.load_arm`), loaded once."""
     from mfjax import robot
@@ -199,7 +193,7 @@ def run_closed_loop(planner: Planner, garments: Sequence, stages: StagePlan, see
     x = model.rest_positions if start_positions is None else jnp.asarray(
         _start_positions(garments, start_positions, np.asarray(model.rest_positions)))
     # Push apart pairs closer than the collision distance first, so the layers do not pop.
-    state = _init_at_fn()(model, x)
+    state = sim.init_batch(model, x, separate_iterations=SEPARATE_ITERATIONS)
     n = planner.cvae_config.num_points
     ids = np.stack([observation_ids(g.num_vertices, n, seed + i) for i, g in enumerate(garments)])
     # Garment i's key depends on (seed, i) only, so a garment folds the same alone or in a batch.

@@ -326,13 +326,6 @@ def _rollout_fn(steps_per_frame: int, self_collision: bool):
     return jax.jit(jax.vmap(f))
 
 
-@functools.lru_cache(maxsize=None)
-def _init_fn():
-    # Layers meshed closer than the collision distance are pushed apart first (as
-    # `program.fold_sequence_host` does), so the first steps do not pop.
-    return jax.jit(jax.vmap(lambda m: sim.init(m, separate_iterations=SEPARATE_ITERATIONS)))
-
-
 @dataclasses.dataclass
 class ShardOutput:
     """What folding one shard produced (NumPy, real garments only: b = len(garments)).
@@ -408,7 +401,10 @@ class ShardFolder:
             for i in active:
                 q, s, side = steps[i][t]
                 if s == 0:  # a new sequence starts from the garment at rest
-                    states[i] = _to_numpy(_init_fn()(self._single(models[i])))
+                    # Layers meshed closer than the collision distance are pushed apart first (as
+                    # `program.fold_sequence_host` does), so the first steps do not pop.
+                    states[i] = _to_numpy(sim.init_batch(self._single(models[i]),
+                                                         separate_iterations=SEPARATE_ITERATIONS))
                 fn = _stage_inputs_fn(wave[i].spec.category, side, self.timing)
                 inputs[i] = _to_numpy(fn(self._single(models[i]), self._single(states[i]),
                                          self._single(wave[i].keypoints)))

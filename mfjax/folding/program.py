@@ -185,7 +185,7 @@ def fold_sequence_host(garments, sides, params: sim.SimParams | None = None,
     params = params or sim.SimParams()
     model, _ = sim.build_batch(garments, params)
     # Push apart pairs closer than the collision distance first, so the layers do not pop.
-    state = jax.jit(jax.vmap(lambda m: sim.init(m, separate_iterations=SEPARATE_ITERATIONS)))(model)
+    state = sim.init_batch(model, separate_iterations=SEPARATE_ITERATIONS)
     kps = keypoint_arrays(garments)
     model, state, kps = shard_batch((model, state, kps))
     results = []

@@ -7,7 +7,7 @@ grasping. Usage (one garment; vmap both for a batch, see `build_batch`):
   if sim.check_overflow(state): ...  # or use sim.rollout_with_retry
 """
 
-from mfjax.sim.driver import rollout_with_retry
+from mfjax.sim.driver import init_batch, rollout_with_retry
 from mfjax.sim.grasp import grasped_vertex_ids
 from mfjax.sim.model import ClothModel, build_batch, build_model, mesh_edges, stack_models, with_capacity
 from mfjax.sim.params import SimParams
@@ -20,7 +20,7 @@ from mfjax.sim.meshes import grid_cloth, two_layer_cloth
 
 __all__ = [
     "SimParams", "ClothModel", "ClothState", "Control", "build_model", "build_batch",
-    "stack_models", "with_capacity", "init", "step", "rollout", "rollout_with_retry",
+    "stack_models", "with_capacity", "init", "init_batch", "step", "rollout", "rollout_with_retry",
     "check_overflow", "describe_errors", "grasped_vertex_ids", "edge_strain", "mesh_edges",
     "grid_cloth", "two_layer_cloth", "CELL_OVERFLOW", "NEIGHBOUR_OVERFLOW", "NONFINITE",
     "SKIN_EXCEEDED", "OVERFLOW_BITS",

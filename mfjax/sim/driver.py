@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mfjax.sim.model import with_capacity
-from mfjax.sim.state import OVERFLOW_BITS, check_overflow
+from mfjax.sim.state import OVERFLOW_BITS, init
 from mfjax.sim.step import rollout
 
 _JITTED = {}
@@ -22,6 +22,32 @@ def _jitted(batched: bool, record_every: int, self_collision: bool):
       f = jax.vmap(f, in_axes=(0, 0, 1))
     _JITTED[key] = jax.jit(f)
   return _JITTED[key]
+
+
+_INIT_JITTED = {}
+
+
+def init_batch(model, positions=None, *, separate_iterations: int = 0):
+  """`init` of a batch (leading axis B on model and positions), one compiled function per
+  (separate_iterations, with/without positions) for the whole process, so callers that
+  fold batch after batch do not rebuild and recompile it.
+
+  Args:
+    model: batched ClothModel (`build_batch`).
+    positions: float [B, n, 3] or None (each garment's rest shape).
+    separate_iterations: as in `init` (static).
+  Returns:
+    batched ClothState.
+  """
+  key = (separate_iterations, positions is None)
+  if key not in _INIT_JITTED:
+    if positions is None:
+      f = jax.vmap(lambda m: init(m, separate_iterations=separate_iterations))
+    else:
+      f = jax.vmap(lambda m, x: init(m, x, separate_iterations=separate_iterations))
+    _INIT_JITTED[key] = jax.jit(f)
+  f = _INIT_JITTED[key]
+  return f(model) if positions is None else f(model, positions)
 
 
 def rollout_with_retry(model, state, controls, *, chunk_steps: int = 20, record_every: int = 1,
