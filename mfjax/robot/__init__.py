@@ -19,7 +19,7 @@ from mfjax.robot.coupling import (apply_capsules, arm_capsules, interpolate_join
                                    step_with_arms, step_with_capsules)
 from mfjax.robot.dh import XARM6_DH, XARM6_LIMITS_DEG, dh_forward
 from mfjax.robot.dynamics import init_data, track_joint_path
-from mfjax.robot.ik import IKResult, solve_ik, solve_ik_multistart
+from mfjax.robot.ik import IKResult, aimed_starts, solve_ik, solve_ik_multistart
 from mfjax.robot.loop import (ArmSetup, ArmTrace, SegmentStats, execute_segment, fingertips, park_target,
                               make_arm_setup, retreat, start_stage)
 from mfjax.robot.plan import (JointPath, assign_arms, execute_waypoints, plan_joint_path,
@@ -29,7 +29,7 @@ __all__ = [
     "Arm", "Mount", "Frames", "IKResult", "JointPath", "HOME_Q", "JOINT_SPEED_LIMIT",
     "MJCF_PATH", "XARM6_DH", "XARM6_LIMITS_DEG", "load_arm", "default_mounts", "mount_at",
     "frames", "mjx_kinematics", "fingertip", "fingertip_pose", "flange_pose", "clip_to_limits",
-    "dh_forward", "solve_ik", "solve_ik_multistart", "plan_joint_path", "reach_start",
+    "dh_forward", "solve_ik", "solve_ik_multistart", "aimed_starts", "plan_joint_path", "reach_start",
     "execute_waypoints", "assign_arms", "reachability", "workspace_grid", "capsules",
     "push_out_of_capsules", "camera_capsules", "closest_on_segments", "table_clearance", "init_data",
     "track_joint_path", "apply_capsules", "arm_capsules", "step_with_arms", "rollout_with_arms",

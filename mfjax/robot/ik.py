@@ -2,8 +2,12 @@
 
 Position has priority; the tool axis is pulled towards straight down (a grasp from
 above) in the position task's null space, so it never costs position accuracy. Every
-iteration is projected onto the joint limits. The iteration count is static (a
-`fori_loop`), so the solve jit-compiles once and vmaps over targets, arms and garments.
+iteration is projected onto the joint bounds (the joint limits, or tighter `lower` /
+`upper`, e.g. the box a joint speed limit allows from the previous pose); a joint pinned
+at a bound that the step pushes further out is frozen for that step (its Jacobian column
+dropped), so the other joints make up the motion it cannot. The best iterate is kept: a
+solve never ends further from the target than its start. The iteration count is static
+(a `fori_loop`), so the solve jit-compiles once and vmaps over targets, arms and garments.
 A target is `reachable` when the final position residual is below `tol`, and `collides`
 when a link capsule of the solution dips below the table (see `capsules.table_clearance`).
 """
@@ -15,7 +19,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from mfjax.robot.capsules import table_clearance
-from mfjax.robot.arm import Arm, Mount, clip_to_limits, fingertip_pose
+from mfjax.robot.arm import PARK_Q, Arm, Mount, fingertip_pose
 
 DOWN = (0.0, 0.0, -1.0)
 
@@ -55,7 +59,8 @@ def _damped_pinv_step(jac, err, damping):
 def solve_ik(arm: Arm, mount: Mount, target: jax.Array, q_init: jax.Array | None = None, *,
              iterations: int = 40, damping: float = 0.02, orient_weight: float = 0.3,
              max_step: float = 0.4, tol: float = 1e-3, table_height: float = 0.0,
-             table_margin: float = 0.0) -> IKResult:
+             table_margin: float = 0.0, lower: jax.Array | None = None,
+             upper: jax.Array | None = None) -> IKResult:
     """Joint angles that put the fingertip at `target` (one arm, one target).
 
     Args:
@@ -70,11 +75,17 @@ def solve_ik(arm: Arm, mount: Mount, target: jax.Array, q_init: jax.Array | None
       tol: m, a target is reachable if the residual ends below it.
       table_height, table_margin: a solution collides if a table capsule comes closer
         than `table_margin` to the plane z = table_height.
+      lower, upper: float32 [6] joint bounds within the joint limits (default the
+        limits); the start is clipped into them.
     Returns:
-      IKResult.
+      IKResult (q within the bounds; the iterate nearest the target, the last one
+      unless an earlier one was more than 0.1 mm nearer).
     """
+    lo = arm.q_lower if lower is None else jnp.maximum(arm.q_lower, lower)
+    hi = arm.q_upper if upper is None else jnp.minimum(arm.q_upper, upper)
+    hi = jnp.maximum(hi, lo)
     q0 = arm.home if q_init is None else q_init
-    q0 = clip_to_limits(arm, q0.astype(jnp.float32))
+    q0 = jnp.clip(q0.astype(jnp.float32), lo, hi)
     target = jnp.asarray(target, jnp.float32)
     down = jnp.asarray(DOWN, jnp.float32)
 
@@ -83,19 +94,32 @@ def solve_ik(arm: Arm, mount: Mount, target: jax.Array, q_init: jax.Array | None
     # projection leaks into the position, and the last iterations remove that leak.
     n_orient = (2 * iterations) // 3
 
-    def body(i, q):
+    def body(i, carry):
+        q, best_q, best_r = carry
         p, axis, jp, ja = _pose_and_jacobians(arm, mount, q)
+        r = jnp.linalg.norm(target - p)
+        better = r < best_r
+        best_q, best_r = jnp.where(better, q, best_q), jnp.where(better, r, best_r)
         w_o = jnp.where(i < n_orient, orient_weight, 0.0)
+        dq1, _ = _damped_pinv_step(jp, target - p, damping)
+        # Joints at a bound that the step would push out stay put: drop their columns.
+        eps = 1e-6
+        free = ~(((q <= lo + eps) & (dq1 < 0)) | ((q >= hi - eps) & (dq1 > 0)))
+        jp = jp * free[None, :]
+        ja = ja * free[None, :]
         dq1, pinv = _damped_pinv_step(jp, target - p, damping)
-        null = jnp.eye(q.shape[0], dtype=q.dtype) - pinv @ jp
+        null = jnp.diag(free.astype(q.dtype)) - pinv @ jp
         ja_n = ja @ null
         dq2, _ = _damped_pinv_step(ja_n, w_o * (down - axis) - ja @ dq1, 0.1)
         dq = dq1 + jnp.where(i < n_orient, 1.0, 0.0) * (null @ dq2)
         n = jnp.linalg.norm(dq)
         dq = dq * jnp.minimum(1.0, max_step / jnp.maximum(n, 1e-12))
-        return clip_to_limits(arm, q + dq)
+        return jnp.clip(q + dq, lo, hi), best_q, best_r
 
-    q = jax.lax.fori_loop(0, iterations, body, q0)
+    q, best_q, best_r = jax.lax.fori_loop(0, iterations, body, (q0, q0, jnp.asarray(jnp.inf, jnp.float32)))
+    pos, _ = fingertip_pose(arm, mount, q)
+    res = jnp.linalg.norm(target - pos)
+    q = jnp.where(best_r < res - 1e-4, best_q, q)
     pos, _ = fingertip_pose(arm, mount, q)
     res = jnp.linalg.norm(target - pos)
     clear = table_clearance(arm, mount, q, table_height)
@@ -103,15 +127,28 @@ def solve_ik(arm: Arm, mount: Mount, target: jax.Array, q_init: jax.Array | None
                     collides=clear < table_margin, clearance=clear)
 
 
+def aimed_starts(arm: Arm, mount: Mount, target: jax.Array) -> jax.Array:
+    """Two deterministic IK starts [2, 6] turned towards the target: `arm.home` (tool
+    down, fingertip ~0.35 m out) and the folded `PARK_Q` (fingertip ~0.15 m out, high),
+    with joint 1 at the target's bearing from the base axis."""
+    b = mount.to_base(jnp.asarray(target, jnp.float32))
+    yaw = jnp.arctan2(b[1], b[0])
+    seeds = jnp.stack([arm.home, jnp.asarray(PARK_Q, jnp.float32)])
+    return seeds.at[:, 0].set(yaw)
+
+
 def solve_ik_multistart(arm: Arm, mount: Mount, target: jax.Array, key: jax.Array,
                         num_starts: int = 4, **kwargs) -> IKResult:
-    """`solve_ik` from `arm.home` and `num_starts - 1` random starts within the limits;
-    returns the best (reachable and collision-free first, then smallest residual)."""
+    """`solve_ik` from `arm.home`, the two `aimed_starts` (num_starts >= 3) and random
+    starts within the limits (the rest of `num_starts`); returns the best (collision-free
+    first, then smallest residual)."""
     lo, hi = arm.q_lower, arm.q_upper
+    n_aim = 2 if num_starts >= 3 else 0
     # Random starts in the central part of the range (the +-360 deg joints wrap).
     lo_s, hi_s = jnp.maximum(lo, -jnp.pi), jnp.minimum(hi, jnp.pi)
-    rnd = jax.random.uniform(key, (num_starts - 1, lo.shape[0]), minval=lo_s, maxval=hi_s)
-    starts = jnp.concatenate([arm.home[None], rnd], axis=0)
+    rnd = jax.random.uniform(key, (num_starts - 1 - n_aim, lo.shape[0]), minval=lo_s, maxval=hi_s)
+    parts = [arm.home[None]] + ([aimed_starts(arm, mount, target)] if n_aim else []) + [rnd]
+    starts = jnp.concatenate(parts, axis=0)
     res = jax.vmap(lambda q0: solve_ik(arm, mount, target, q0, **kwargs))(starts)
     score = res.residual + jnp.where(res.collides, 1.0, 0.0)
     i = jnp.argmin(score)

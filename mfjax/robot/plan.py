@@ -1,9 +1,10 @@
 """Joint paths through fingertip waypoints, and what the arms actually execute.
 
 `plan_joint_path` turns waypoints [k, 3] into joint angles [k, 6] for one arm: each
-waypoint is solved by IK warm-started at the previous joint angles, then the joint change
-is clipped to the joint speed limits over `dt` seconds; a solution whose links would go
-into the table is not executed (the arm holds). The fingertip positions the arm reaches
+waypoint is solved by IK warm-started at the previous joint angles within the box the
+joint speed limits allow over `dt` seconds (the pose nearest the waypoint the arm can be
+in by then); a solution whose links would go into the table is not executed (the arm
+holds). The fingertip positions the arm reaches
 are returned beside the asked-for ones, so the closed loop moves the cloth where the arm
 is, never where an unreachable target is.
 
@@ -30,7 +31,8 @@ class JointPath:
     positions: float32 [k, 3] the fingertip at q (table frame).
     reachable: bool [k] the IK solved the waypoint to tolerance (ignoring speed).
     collides: bool [k] the IK solution had a link in the table (the arm held instead).
-    speed_limited: bool [k] the joint speed limit cut the step.
+    speed_limited: bool [k] reachable, but not within the joint speed limit (the
+      speed-bounded pose ended more than `tol` from the waypoint).
     error: float32 [k] |waypoint - positions|, m (tracking error, all causes).
     """
 
@@ -45,23 +47,35 @@ class JointPath:
 def plan_joint_path(arm: Arm, mount: Mount, waypoints: jax.Array, q_start: jax.Array,
                     dt: float, *, iterations: int = 12, tol: float = 2e-3,
                     table_margin: float = 0.0, speed_scale: float = 1.0,
-                    orient_weight: float = 0.0) -> JointPath:
+                    orient_weight: float = 0.0, min_height: float = 0.0) -> JointPath:
     """Joint path of one arm through fingertip waypoints [k, 3] (table frame).
+
+    Each waypoint is solved twice, both warm-started at the previous joint angles: once
+    within the joint limits alone (is the waypoint reachable at all?) and once within
+    the box the joint speed limit allows over `dt` (each joint within `qd_max * dt` of
+    its previous angle): that solve is executed, the fingertip as near the waypoint as
+    the arm gets at its speed (the redundant joints make up for a joint at its speed
+    bound). A waypoint below `min_height` (under the table) is aimed at the point above
+    it at that height. If the executed pose would put a link into the table, the arm
+    holds.
 
     Args:
       arm, mount: the arm and its mount.
       waypoints: float32 [k, 3], one per `dt` seconds.
       q_start: float32 [6], the joint angles before the first waypoint.
       dt: seconds between waypoints (the joint speed limit allows `qd_max * dt`).
-      iterations: IK iterations per waypoint (warm-started, so few are needed).
+      iterations: IK iterations per waypoint and solve (warm-started, so few are needed).
       tol: m, reachability tolerance.
       table_margin: m, clearance the links must keep from the table.
       speed_scale: fraction of the published joint speed limit to use.
       orient_weight: the IK's tool-down pull along the path; 0 (default) keeps the
         orientation the arm has (the smallest joint motion), the approach already
         pointed the tool down (`reach_start`).
+      min_height: m, lowest fingertip height aimed at (table frame; the table top is 0).
     Returns:
-      JointPath.
+      JointPath (`reachable`: within the joint limits, ignoring speed, and not more than
+      `tol` below `min_height`; `speed_limited`: reachable, but the speed-bounded pose ended more
+      than `tol` from it).
     """
     waypoints = jnp.asarray(waypoints, jnp.float32)
     if waypoints.ndim != 2 or waypoints.shape[-1] != 3:
@@ -69,14 +83,16 @@ def plan_joint_path(arm: Arm, mount: Mount, waypoints: jax.Array, q_start: jax.A
     max_dq = arm.qd_max * (speed_scale * dt)
 
     def one(q_prev, target):
-        sol = ik.solve_ik(arm, mount, target, q_prev, iterations=iterations, tol=tol,
-                          table_margin=table_margin, orient_weight=orient_weight)
-        dq = jnp.where(sol.collides, 0.0, sol.q - q_prev)
-        dq_c = jnp.clip(dq, -max_dq, max_dq)
-        q = q_prev + dq_c
+        below = target[2] < min_height - tol
+        aim = target.at[2].max(min_height)
+        kw = dict(iterations=iterations, tol=tol, table_margin=table_margin,
+                  orient_weight=orient_weight)
+        free = ik.solve_ik(arm, mount, aim, q_prev, **kw)
+        sol = ik.solve_ik(arm, mount, aim, q_prev, lower=q_prev - max_dq, upper=q_prev + max_dq, **kw)
+        q = jnp.where(sol.collides, q_prev, sol.q)
         pos = fingertip(arm, mount, q)
-        out = (q, pos, sol.reachable, sol.collides, jnp.any(jnp.abs(dq - dq_c) > 1e-7),
-               jnp.linalg.norm(target - pos))
+        reach = free.reachable & ~below
+        out = (q, pos, reach, sol.collides, reach & ~sol.reachable, jnp.linalg.norm(target - pos))
         return q, out
 
     _, (q, pos, reach, coll, lim, err) = jax.lax.scan(one, q_start.astype(jnp.float32), waypoints)
@@ -85,11 +101,11 @@ def plan_joint_path(arm: Arm, mount: Mount, waypoints: jax.Array, q_start: jax.A
 
 
 def reach_start(arm: Arm, mount: Mount, target: jax.Array, key: jax.Array, *,
-                num_starts: int = 4, iterations: int = 60, tol: float = 2e-3,
+                num_starts: int = 6, iterations: int = 60, tol: float = 2e-3,
                 table_margin: float = 0.0) -> ik.IKResult:
     """Joint angles at a grasp point before a stage (the approach is not timed: the
-    gripper is open and the cloth at rest). Multi-start IK; check `.reachable` and
-    `.collides` before grasping there."""
+    gripper is open and the cloth at rest). Multi-start IK (home, two starts aimed at
+    the target, random ones); check `.reachable` and `.collides` before grasping there."""
     return ik.solve_ik_multistart(arm, mount, target, key, num_starts, iterations=iterations,
                                   tol=tol, table_margin=table_margin)
 
