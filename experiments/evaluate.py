@@ -58,6 +58,11 @@ def parse_args(argv=None):
     p.add_argument("--cvae")
     p.add_argument("--contact")
     p.add_argument("--batch", type=int, default=32)
+    p.add_argument("--pad-batches", choices=("auto", "on", "off"), default="auto",
+                   help="pad the last batch of a set to --batch (repeating its last garment, "
+                   "scored once) and round capacities up, so every batch reuses one compiled "
+                   "loop; auto: on for accelerators, off on the CPU (where padding costs "
+                   "compute)")
     p.add_argument("--seed", type=int, default=1234)
     p.add_argument("--resolution", type=int, default=2000)
     p.add_argument("--no-ablations", action="store_true")
@@ -127,6 +132,37 @@ def summarize(rows):
             "success": rate([r["success"] for r in rows])}
 
 
+def padded(args) -> bool:
+    if args.pad_batches == "auto":
+        import jax
+        return jax.default_backend() != "cpu"
+    return args.pad_batches == "on"
+
+
+def round_to(args) -> int | None:
+    """Capacity rounding (`sim.build_batch`) when batches are padded: batches of garments of
+    similar size then share one compiled program."""
+    return 256 if padded(args) else None
+
+
+def batches(garments, args):
+    """(start, chunk, number of real garments) in batches of args.batch; with padding the
+    last chunk is filled up with its last garment (same shapes, one compiled program; the
+    garment keys depend on the row, so the real rows fold as without padding)."""
+    for s in range(0, len(garments), args.batch):
+        chunk = list(garments[s:s + args.batch])
+        n = len(chunk)
+        if padded(args) and n < args.batch:
+            chunk += [chunk[-1]] * (args.batch - n)
+        yield s, chunk, n
+
+
+def pad_rows(a, rows: int):
+    """a [n, ...] with its last row repeated up to `rows`."""
+    a = np.asarray(a)
+    return a if a.shape[0] >= rows else np.concatenate([a, np.repeat(a[-1:], rows - a.shape[0], 0)])
+
+
 def stage_table(planner, garments, category, task_ids, oracle, encoder, args, episodes):
     """Table V rows of one category (one per stage), and its garment-stage lines in
     `episodes`: `episode.execute_stages` in batches of args.batch, the oracle's frames
@@ -138,12 +174,12 @@ def stage_table(planner, garments, category, task_ids, oracle, encoder, args, ep
     config = LoopConfig(**ABLATIONS["Ours (re-plan every 10 frames)"]).validate()
     per_stage = {t: [] for t in task_ids}
     t0 = time.time()
-    for s in range(0, len(garments), args.batch):
-        chunk = garments[s:s + args.batch]
-        part = {**oracle, "stage_frames": [f[s:s + len(chunk)] for f in oracle["stage_frames"]]}
+    for s, chunk, n in batches(garments, args):
+        part = {**oracle, "stage_frames": [pad_rows(f[s:s + n], len(chunk))
+                                           for f in oracle["stage_frames"]]}
         for res in episode.execute_stages(planner, chunk, stages, seed=args.seed + s,
-                                          config=config, oracle=part):
-            for b, g in enumerate(chunk):
+                                          config=config, oracle=part, round_to=round_to(args)):
+            for b, g in enumerate(chunk[:n]):
                 r = {k: float(v[b]) for k, v in res.metrics.items()}
                 r.update(garment=g.name, category=category, table="V-stage", task_id=res.task_id,
                          plans_used=int(res.plans_used[b]), error_bits=int(res.error_bits[b]))
@@ -206,10 +242,10 @@ def main(argv=None) -> int:
         config = LoopConfig(**cfg_kw).validate()
         rows = []
         t_run = time.time()
-        for s in range(0, len(garments), args.batch):
-            chunk = garments[s:s + args.batch]
-            out = episode.run_closed_loop(planner, chunk, stages, seed=args.seed + s, config=config)
-            for b, g in enumerate(chunk):
+        for s, chunk, n_real in batches(garments, args):
+            out = episode.run_closed_loop(planner, chunk, stages, seed=args.seed + s, config=config,
+                                          round_to=round_to(args))
+            for b, g in enumerate(chunk[:n_real]):
                 ref = None if oracle_finals is None else oracle_finals[g.name]
                 r = episode.score(category, g, out["final"][b], ref)
                 r.update(garment=g.name, category=category, table=tag, instruction=instruction,
@@ -237,7 +273,7 @@ def main(argv=None) -> int:
         ablations = {}
     for c in tqdm(cats, desc="categories"):
         held = held_out_garments(args, c, n)
-        oracle = episode.run_oracle(held, stages_for(c))
+        oracle = episode.run_oracle(held, stages_for(c), round_to=round_to(args))
         oracle_finals = {g.name: oracle["final"][b] for b, g in enumerate(held)}
         orows = [episode.score(c, g, oracle["final"][b]) for b, g in enumerate(held)]
         table1.append({"category": c, "set": "oracle (heuristic)", **summarize(orows)})

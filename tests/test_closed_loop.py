@@ -78,6 +78,12 @@ def test_batch_equals_single(planner, garments, stages, batch_run):
     alone = episode.run_closed_loop(planner, garments[:1], stages, seed=0, config=LOOP)
     v = garments[0].num_vertices
     np.testing.assert_allclose(alone["final"][0, :v], batch_run["final"][0, :v], atol=2e-4)
+    # evaluate's padded batches: capacities rounded up (here to 64) and the batch filled
+    # with a repeat of the garment; the real row folds as alone.
+    pad = episode.run_closed_loop(planner, [garments[0]] * 2, stages, seed=0, config=LOOP,
+                                  round_to=64)
+    assert pad["final"].shape[1] % 64 == 0 and pad["final"].shape[1] >= v
+    np.testing.assert_allclose(pad["final"][0, :v], alone["final"][0, :v], atol=2e-4)
 
 
 @pytest.mark.parametrize("mode", ["no_contact", "open_loop", "next_step"])

@@ -173,9 +173,11 @@ def _start_positions(garments: Sequence, start_positions, rest: np.ndarray) -> n
 
 def run_closed_loop(planner: Planner, garments: Sequence, stages: StagePlan, seed: int = 0,
                     config: LoopConfig = LoopConfig(), sim_params: sim.SimParams | None = None,
-                    mounts=None, start_positions=None):
+                    mounts=None, start_positions=None, round_to: int | None = None):
     """Folds a batch of garments of one category in closed loop (`mounts`: where the arms
     stand with config.robot="arm", default beside each garment; see `hardware_inputs`).
+    `round_to`: capacities rounded up as in `sim.build_batch`, so batches of garments of
+    similar size reuse one compiled loop (V_cap below is then the rounded capacity).
 
     `start_positions` (optional): where the garments start instead of their rest shape,
     float [B, n, 3] or a list of B arrays [n_i, 3] (n at least the garment's vertex
@@ -189,7 +191,7 @@ def run_closed_loop(planner: Planner, garments: Sequence, stages: StagePlan, see
     config.robot="arm" / observe="camera"), `error_bits` [B], `point_ids` int32 [B, N]
     (the observed vertex ids); with the arms also `mounts` (robot.Mount, [B, 2] bases).
     """
-    model, _ = sim.build_batch(list(garments), sim_params or sim.SimParams())
+    model, _ = sim.build_batch(list(garments), sim_params or sim.SimParams(), round_to=round_to)
     x = model.rest_positions if start_positions is None else jnp.asarray(
         _start_positions(garments, start_positions, np.asarray(model.rest_positions)))
     # Push apart pairs closer than the collision distance first, so the layers do not pop.
@@ -215,7 +217,7 @@ def run_closed_loop(planner: Planner, garments: Sequence, stages: StagePlan, see
 
 
 def run_oracle(garments: Sequence, task_ids: Sequence[str], sim_params: sim.SimParams | None = None,
-               timing: FoldTiming = FoldTiming()):
+               timing: FoldTiming = FoldTiming(), round_to: int | None = None):
     """The heuristic fold of the same stages (the upper-bound baseline).
 
     Returns dict with `final` float32 [B, V_cap, 3], `counts` [B], `frames`
@@ -226,7 +228,8 @@ def run_oracle(garments: Sequence, task_ids: Sequence[str], sim_params: sim.SimP
     after its start) and `error_bits` [B].
     """
     sides = [split_task_id(t)[1] for t in task_ids]
-    results, final, counts, bits = fold_sequence_host(list(garments), sides, sim_params, timing)
+    results, final, counts, bits = fold_sequence_host(list(garments), sides, sim_params, timing,
+                                                      round_to=round_to)
     frames = np.concatenate([r.frames[:, 1:] for r in results], axis=1)
     return {"final": final, "counts": counts, "frames": frames, "error_bits": bits,
             "stage_frames": [r.frames for r in results], "task_ids": list(task_ids),
@@ -356,7 +359,7 @@ def loop_positions_at(start, frames, loop_steps_per_frame: int, step: int):
 
 def execute_stages(planner: Planner, garments: Sequence, stages: StagePlan, seed: int = 0,
                    config: LoopConfig = LoopConfig(), sim_params: sim.SimParams | None = None,
-                   oracle: dict | None = None) -> list[StageExecution]:
+                   oracle: dict | None = None, round_to: int | None = None) -> list[StageExecution]:
     """Each stage of a batch of garments of one category executed by the closed loop from
     the oracle's state before that stage, compared with the oracle's frames of the stage.
 
@@ -402,7 +405,7 @@ def execute_stages(planner: Planner, garments: Sequence, stages: StagePlan, seed
                          f'with the ground truth), got {config.observe!r}')
     config = config.replace(record_plans=True).validate()
     if oracle is None:
-        oracle = run_oracle(garments, stages.task_ids, sim_params)
+        oracle = run_oracle(garments, stages.task_ids, sim_params, round_to=round_to)
     if list(oracle["task_ids"]) != list(stages.task_ids):
         raise ValueError(f"execute_stages: the oracle folded {oracle['task_ids']}, the stages "
                          f"are {stages.task_ids}")
@@ -426,7 +429,8 @@ def execute_stages(planner: Planner, garments: Sequence, stages: StagePlan, seed
                         [stages.scores[s]])
         gt_all = np.asarray(oracle["stage_frames"][s])  # [B, F + 1, V_cap, 3]
         run = run_closed_loop(planner, garments, one, seed=seed, config=config,
-                              sim_params=sim_params, start_positions=gt_all[:, 0])
+                              sim_params=sim_params, start_positions=gt_all[:, 0],
+                              round_to=round_to)
         ids = run["point_ids"]  # [B, N]
         take = lambda a: np.take_along_axis(a, ids[:, None, :, None], axis=2)
         truth = take(gt_all[:, [0, mid, last]])

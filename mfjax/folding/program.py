@@ -172,8 +172,10 @@ def shard_batch(tree):
 
 
 def fold_sequence_host(garments, sides, params: sim.SimParams | None = None,
-                       timing: FoldTiming = FoldTiming(), self_collision: bool = True):
-    """Folds a list of garments of one category through the stages `sides`.
+                       timing: FoldTiming = FoldTiming(), self_collision: bool = True,
+                       round_to: int | None = None):
+    """Folds a list of garments of one category through the stages `sides` (`round_to`:
+    capacities rounded up as in `sim.build_batch`, to share compiled programs).
 
     Returns:
       (results: list over stages of StageResult with batch axis [B, ...] as NumPy,
@@ -183,7 +185,7 @@ def fold_sequence_host(garments, sides, params: sim.SimParams | None = None,
     if any(g.category != category for g in garments):
         raise ValueError("fold_sequence_host: all garments of one batch must share a category")
     params = params or sim.SimParams()
-    model, _ = sim.build_batch(garments, params)
+    model, _ = sim.build_batch(garments, params, round_to=round_to)
     # Push apart pairs closer than the collision distance first, so the layers do not pop.
     state = sim.init_batch(model, separate_iterations=SEPARATE_ITERATIONS)
     kps = keypoint_arrays(garments)

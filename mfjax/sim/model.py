@@ -268,10 +268,20 @@ def _mesh_of(item):
   return np.asarray(vertices), np.asarray(faces)
 
 
+def _round_up(n: int, multiple: int) -> int:
+  return -(-int(n) // multiple) * multiple
+
+
 def build_batch(meshes: Sequence, params: SimParams | None = None, *,
                 capacity_factor: float = 1.25, min_cell_capacity: int = 8,
-                min_neighbour_capacity: int = 16, **capacities) -> tuple[ClothModel, np.ndarray]:
+                min_neighbour_capacity: int = 16, round_to: int | None = None,
+                **capacities) -> tuple[ClothModel, np.ndarray]:
   """Pads a list of garments (or (vertices, faces) pairs) to one capacity and stacks them.
+
+  `round_to` (e.g. 256): the vertex, edge and face capacities are rounded up to a
+  multiple of it and the self-collision capacities to a multiple of 8, so batches of
+  garments of similar size share one compiled program (padding changes no result; the
+  valences, which set the edge colouring, are left as measured).
 
   Returns:
     (model with a leading batch axis B on every array leaf, vertex_mask bool [B, V]).
@@ -294,6 +304,13 @@ def build_batch(meshes: Sequence, params: SimParams | None = None, *,
       face_capacity=max(m.faces.shape[0] for m in singles),
       cell_capacity=max(m.cell_capacity for m in singles),
       neighbour_capacity=max(m.neighbour_capacity for m in singles))
+  if round_to is not None:
+    if int(round_to) < 1:
+      raise ValueError(f"build_batch: round_to must be >= 1, got {round_to}")
+    for k in ("vertex_capacity", "edge_capacity", "face_capacity"):
+      caps[k] = _round_up(caps[k], int(round_to))
+    for k in ("cell_capacity", "neighbour_capacity"):
+      caps[k] = _round_up(caps[k], 8)
   caps.update({k: v for k, v in capacities.items() if v is not None})
   padded = [build_model(*_mesh_of(m), params, as_numpy=True, **caps) for m in meshes]
   model = jax.tree.map(jnp.asarray, stack_models(padded, xp=np))
