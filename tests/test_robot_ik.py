@@ -73,18 +73,19 @@ def test_speed_box_solve_matches_brute_force(boxed):
 
 
 def test_solve_never_ends_further_than_its_start(arm, mount):
-    # Random starts anywhere in the limits towards random table-box targets, few
-    # iterations: without the best iterate a damped step can diverge near a singularity.
+    # Random starts anywhere in the limits towards random table-box targets, a path
+    # step's 12 iterations: without the best iterate a damped step can diverge near a
+    # singularity (5 of these 256 solves ended up to 0.30 m further than they started).
     rng = np.random.default_rng(1)
-    n = 64
+    n = 256
     lo, hi = np.asarray(arm.q_lower), np.asarray(arm.q_upper)
     q0 = rng.uniform(np.maximum(lo, -np.pi), np.minimum(hi, np.pi), (n, 6)).astype(np.float32)
     targets = rng.uniform([-0.5, -0.5, 0.0], [0.5, 0.5, 0.6], (n, 3)).astype(np.float32)
     fk = jax.jit(jax.vmap(lambda q: robot.fingertip(arm, mount, q)))
     start = np.linalg.norm(np.asarray(fk(jnp.asarray(q0))) - targets, axis=1)
-    solve = jax.jit(jax.vmap(lambda t, q: robot.solve_ik(arm, mount, t, q, iterations=5, orient_weight=0.0)))
+    solve = jax.jit(jax.vmap(lambda t, q: robot.solve_ik(arm, mount, t, q, iterations=12, orient_weight=0.0)))
     res = jax.tree.map(np.asarray, solve(jnp.asarray(targets), jnp.asarray(q0)))
-    assert (res.residual <= start + 1e-6).all()
+    assert (res.residual <= start + 1e-4).all()  # (the last iterate unless 0.1 mm worse)
     np.testing.assert_allclose(np.asarray(fk(jnp.asarray(res.q))), res.position, atol=1e-6)
 
 

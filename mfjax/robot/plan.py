@@ -47,7 +47,7 @@ class JointPath:
 def plan_joint_path(arm: Arm, mount: Mount, waypoints: jax.Array, q_start: jax.Array,
                     dt: float, *, iterations: int = 12, tol: float = 2e-3,
                     table_margin: float = 0.0, speed_scale: float = 1.0,
-                    orient_weight: float = 0.0, min_height: float = 0.0) -> JointPath:
+                    orient_weight: float = 0.3, min_height: float = 0.0) -> JointPath:
     """Joint path of one arm through fingertip waypoints [k, 3] (table frame).
 
     Each waypoint is solved twice, both warm-started at the previous joint angles: once
@@ -68,9 +68,11 @@ def plan_joint_path(arm: Arm, mount: Mount, waypoints: jax.Array, q_start: jax.A
       tol: m, reachability tolerance.
       table_margin: m, clearance the links must keep from the table.
       speed_scale: fraction of the published joint speed limit to use.
-      orient_weight: the IK's tool-down pull along the path; 0 (default) keeps the
-        orientation the arm has (the smallest joint motion), the approach already
-        pointed the tool down (`reach_start`).
+      orient_weight: the IK's tool-down pull along the path (in the position task's null
+        space); 0 keeps the orientation the arm has (the smallest joint motion). 0.3: a
+        tilted tool put the palm or wrist into the table on low waypoints (recorded
+        closed-loop paths of 20 short-sleeve folds: 25 held waypoints with 0, 2 with 0.3;
+        99th-percentile tracking error 45 -> 17 mm).
       min_height: m, lowest fingertip height aimed at (table frame; the table top is 0).
     Returns:
       JointPath (`reachable`: within the joint limits, ignoring speed, and not more than
@@ -88,7 +90,8 @@ def plan_joint_path(arm: Arm, mount: Mount, waypoints: jax.Array, q_start: jax.A
         kw = dict(iterations=iterations, tol=tol, table_margin=table_margin,
                   orient_weight=orient_weight)
         free = ik.solve_ik(arm, mount, aim, q_prev, **kw)
-        sol = ik.solve_ik(arm, mount, aim, q_prev, lower=q_prev - max_dq, upper=q_prev + max_dq, **kw)
+        box = dict(lower=q_prev - max_dq, upper=q_prev + max_dq)
+        sol = ik.solve_ik(arm, mount, aim, q_prev, **box, **kw)
         q = jnp.where(sol.collides, q_prev, sol.q)
         pos = fingertip(arm, mount, q)
         reach = free.reachable & ~below
