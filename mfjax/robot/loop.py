@@ -7,7 +7,8 @@ Gripper g is driven by arm g (`ArmSetup.mounts`, two arms). What the closed loop
   its contact (multi-start IK, tool down). An arm whose contact is unreachable or would
   put a link into the table skips its grasp (reported) and parks (`PARK_Q`).
 - for every segment, `execute_segment`: the gripper waypoints [2, k, 3] become joint paths
-  (warm-started IK, joint speed limits, `plan_joint_path`); the simulator's grippers are
+  (warm-started IK within the box the joint speed limits allow per frame,
+  `plan_joint_path`); the simulator's grippers are
   placed at the arm's fingertip (forward kinematics of the joint angles interpolated per
   simulator step), never at a waypoint the arm did not reach; the links are collision
   capsules for the cloth (`rollout_with_arms`: the free vertices are pushed out of them
@@ -60,9 +61,11 @@ def make_arm_setup(vertices, arm: Arm | None = None, **mount_kwargs) -> ArmSetup
 class SegmentStats:
     """What the arms could not do in one segment (active arms only).
 
-    unreachable: int32 [] waypoints the IK did not solve to tolerance.
+    unreachable: int32 [] waypoints the IK did not solve to tolerance within the joint
+      limits (ignoring speed), or under the table (`plan_joint_path`).
     colliding: int32 [] waypoints whose IK solution had a link in the table (held).
-    speed_limited: int32 [] waypoints where the joint speed limit cut the step.
+    speed_limited: int32 [] waypoints reachable, but not within the joint speed limit
+      (the speed-bounded pose the arm took ended more than the tolerance away).
     max_error: float32 [] largest |waypoint - fingertip|, m.
     """
 
