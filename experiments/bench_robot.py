@@ -3,8 +3,9 @@
   python -m experiments.bench_robot --batch 1,16 [--out FILE.jsonl]
 
 One closed-loop step (segment) = `--frames` frames (default 10) for B garments x 2 arms:
-  segment_ik      execute_waypoints: warm-started IK (12 its) + speed limits per frame
-  stage_start     assign_arms: multistart IK (4 starts x 60 its) to both contacts
+  segment_ik      execute_waypoints: warm-started IK per frame (12 its, joint limits) + the
+                  speed-box IK the arm executes (12 its)
+  stage_start     assign_arms: multistart IK (6 starts x 60 its) to both contacts
   servo           MJX stepping of both arms through the segment (8 steps of 2 ms a frame)
   capsule_push    push 2000 cloth vertices out of the 2 x 7 link capsules, per frame
   observe         render 640x480 depth + noise + 2048-point partial cloud (1200-vertex mesh)
