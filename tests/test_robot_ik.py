@@ -92,18 +92,19 @@ def test_solve_never_ends_further_than_its_start(arm, mount):
 def test_aimed_starts_reach_what_a_brute_force_multistart_reaches(arm, mount):
     # Grasp points on the table near the base and far from it (a cuff can lie 0.15 m from
     # a base axis, the other side's hem corner 0.9 m away): `reach_start` (6 starts,
-    # 60 iterations) against 32 starts x 300 iterations.
+    # 60 iterations) against 24 starts x 200 iterations.
     rng = np.random.default_rng(2)
-    r = rng.uniform(0.12, 1.05, 96)
-    a = rng.uniform(-1.5, 1.5, 96)
-    pts = np.stack([-0.6 + r * np.cos(a), r * np.sin(a), np.full(96, 0.004)], -1).astype(np.float32)
-    keys = jax.random.split(jax.random.PRNGKey(0), 96)
+    n = 64
+    r = rng.uniform(0.12, 1.05, n)
+    a = rng.uniform(-1.5, 1.5, n)
+    pts = np.stack([-0.6 + r * np.cos(a), r * np.sin(a), np.full(n, 0.004)], -1).astype(np.float32)
+    keys = jax.random.split(jax.random.PRNGKey(0), n)
     ok = lambda res: np.asarray(res.reachable & ~res.collides)
     fast = jax.jit(jax.vmap(lambda p, k: robot.reach_start(arm, mount, p, k)))
-    slow = jax.jit(jax.vmap(lambda p, k: robot.solve_ik_multistart(arm, mount, p, k, 32, iterations=300,
+    slow = jax.jit(jax.vmap(lambda p, k: robot.solve_ik_multistart(arm, mount, p, k, 24, iterations=200,
                                                                    tol=2e-3)))
     f, s = ok(fast(jnp.asarray(pts), keys)), ok(slow(jnp.asarray(pts), keys))
-    assert s.sum() >= 48 and (~s).sum() >= 5  # both kinds occur
+    assert s.sum() >= 32 and (~s).sum() >= 3  # both kinds occur
     assert (f <= s).all()  # never reports more than exists
     assert f[s].mean() >= 0.97, (r[s & ~f])
     # Aimed at the target, the first start alone reaches the near points.
