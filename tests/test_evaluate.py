@@ -87,3 +87,20 @@ def test_bad_arguments_name_the_problem():
         evaluate.main(["--quick", "--out", "/tmp/unused", "--categories", "socks"])
     with pytest.raises(SystemExit, match="--garments must be >= 1"):
         evaluate.main(["--quick", "--out", "/tmp/unused", "--garments", "0"])
+
+
+def test_padded_batches_fill_the_last_batch_and_score_only_real_rows():
+    import argparse
+    args = argparse.Namespace(batch=4, pad_batches="on")
+    got = list(evaluate.batches(list("abcdefghij"), args))
+    assert [(s, "".join(c), n) for s, c, n in got] == [(0, "abcd", 4), (4, "efgh", 4), (8, "ijjj", 2)]
+    assert evaluate.round_to(args) == 256
+    frames = np.arange(2 * 3).reshape(2, 3)
+    np.testing.assert_array_equal(evaluate.pad_rows(frames, 4), [[0, 1, 2], [3, 4, 5], [3, 4, 5], [3, 4, 5]])
+    off = argparse.Namespace(batch=4, pad_batches="off")
+    assert [len(c) for _, c, _ in evaluate.batches(list("abcdefghij"), off)] == [4, 4, 2]
+    assert evaluate.round_to(off) is None
+    # auto: padding only off the CPU (where padded rows cost compute).
+    auto = argparse.Namespace(batch=4, pad_batches="auto")
+    import jax
+    assert evaluate.padded(auto) == (jax.default_backend() != "cpu")
