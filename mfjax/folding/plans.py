@@ -170,10 +170,6 @@ def _plan_bottom_up(positions, vertex_mask, band_fraction: float = 0.0) -> FoldP
         i = jnp.argmin(jnp.where(band, d2, big))
         p = positions[i]
         top = _stack_height(positions, p[:2], 0.025)
-        if band_fraction > 0.0:
-            # A wider band can pick a corner on a slope or a fold not yet flat (its stack
-            # off the table): grasp half-way between the stack's lowest and highest cloth.
-            return jnp.stack([p[0], p[1], 0.5 * (top + _stack_bottom(positions, p[:2], 0.025))])
         return jnp.stack([p[0], p[1], 0.5 * top])
 
     grasp = jnp.stack([corner(x_l), corner(x_r)])
@@ -195,13 +191,6 @@ def _stack_height(positions, xy, radius):
     """Highest vertex z within `radius` of xy [2] (the table, 0, if none)."""
     d2 = jnp.sum((positions[:, :2] - xy) ** 2, axis=-1)
     return jnp.max(jnp.where(d2 < radius**2, positions[:, 2], 0.0))
-
-
-def _stack_bottom(positions, xy, radius):
-    """Lowest vertex z within `radius` of xy [2] (the table, 0, if none)."""
-    d2 = jnp.sum((positions[:, :2] - xy) ** 2, axis=-1)
-    near = d2 < radius**2
-    return jnp.where(jnp.any(near), jnp.min(jnp.where(near, positions[:, 2], jnp.inf)), 0.0)
 
 
 def arc_path(start, end, num_steps: int, move_steps: int, speed: float, lift_ratio: float, dt: float):
