@@ -29,12 +29,6 @@ NUM_GRIPPERS = 2
 SIDE_FOLD_FRACTION = 0.28
 BOTTOM_BAND = 0.04   # m: the vertices this close to the lowest one form the bottom edge
 CORNER_INSET = 0.03  # m: bottom-up grasps this far in from the ends of the bottom edge
-# Pants: after the leg fold the bottom edge is the stacked cuffs, slanted for flared or
-# short legs (the outer corner lowest, the crotch-side corner up to ~6 cm higher); a band
-# of 4 cm then held only the outer corner and the crotch side stayed down (the 5 pants
-# misses of 100, seed 7: rectangularity 0.63-0.70). For pants the band is this fraction
-# of the current height instead, when larger.
-PANTS_BOTTOM_BAND_FRACTION = 0.2
 
 
 @struct.dataclass
@@ -112,8 +106,7 @@ def plan_stage(category: str, side: str, positions, keypoints, vertex_mask=None)
     if vertex_mask is None:
         vertex_mask = jnp.ones(positions.shape[0], bool)
     if side == "bottom-up":
-        return _plan_bottom_up(positions, vertex_mask,
-                               PANTS_BOTTOM_BAND_FRACTION if category == "pants" else 0.0)
+        return _plan_bottom_up(positions, vertex_mask)
     if category == "pants":
         return _plan_pants(side, kp)
     # Sleeve stage of a top: fold the side (sleeve and the side of the torso) in over a
@@ -147,20 +140,19 @@ def plan_stage(category: str, side: str, positions, keypoints, vertex_mask=None)
     )
 
 
-def _plan_bottom_up(positions, vertex_mask, band_fraction: float = 0.0) -> FoldPlan:
+def _plan_bottom_up(positions, vertex_mask) -> FoldPlan:
     """Fold the garment's current bottom edge up onto its top half.
 
     Works on whatever the earlier stages left: the grippers take the two ends of the
-    current bottom edge (the lowest band of vertices, BOTTOM_BAND high or `band_fraction`
-    of the current height if larger, inset from its ends; at each end the lowest vertex)
-    at the middle of the stack's height, so they hold every layer there, and reflect them
-    across the horizontal line half-way between the current bottom and top.
+    current bottom edge (the lowest band of vertices, inset from its ends) at the middle
+    of the stack's height, so they hold every layer there, and reflect them across the
+    horizontal line half-way between the current bottom and top.
     """
     x, y = positions[:, 0], positions[:, 1]
     big = jnp.asarray(1e3, positions.dtype)
     y_lo = jnp.min(jnp.where(vertex_mask, y, big))
     y_hi = jnp.max(jnp.where(vertex_mask, y, -big))
-    band = vertex_mask & (y < y_lo + jnp.maximum(BOTTOM_BAND, band_fraction * (y_hi - y_lo)))
+    band = vertex_mask & (y < y_lo + BOTTOM_BAND)
     x_l = jnp.min(jnp.where(band, x, big)) + CORNER_INSET
     x_r = jnp.max(jnp.where(band, x, -big)) - CORNER_INSET
     fold_y = 0.5 * (y_lo + y_hi)
