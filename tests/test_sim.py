@@ -193,9 +193,9 @@ def test_init_batch_equals_init_per_garment_and_compiles_once():
       one = jax.tree.map(lambda a: a[b], model)
       ref = sim.init(one, None if pos is None else pos[b], separate_iterations=3)
       np.testing.assert_allclose(np.asarray(batch.positions[b]), np.asarray(ref.positions), atol=1e-6)
-    # Layers 2 mm apart are pushed apart to the collision distance (padding untouched).
+    # Layers 2 mm apart are pushed apart (the positions differ from the start).
     assert not np.allclose(np.asarray(batch.positions), np.asarray(model.rest_positions) + (0 if pos is None else 0.01))
-  f = driver._INIT_JITTED[(3, False)]
+  f = driver._init_batch_fn(3)
   n = f._cache_size()
   sim.init_batch(model, x + 0.02, separate_iterations=3)
   assert f._cache_size() == n

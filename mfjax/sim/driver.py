@@ -3,6 +3,8 @@ reallocate larger capacities and redo the chunk (the jax-md neighbour-list patte
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -24,30 +26,25 @@ def _jitted(batched: bool, record_every: int, self_collision: bool):
   return _JITTED[key]
 
 
-_INIT_JITTED = {}
+@functools.lru_cache(maxsize=None)
+def _init_batch_fn(separate_iterations: int):
+  return jax.jit(jax.vmap(lambda m, x: init(m, x, separate_iterations=separate_iterations)))
 
 
 def init_batch(model, positions=None, *, separate_iterations: int = 0):
   """`init` of a batch (leading axis B on model and positions), one compiled function per
-  (separate_iterations, with/without positions) for the whole process, so callers that
-  fold batch after batch do not rebuild and recompile it.
+  `separate_iterations` for the whole process, so callers that fold batch after batch do
+  not rebuild and recompile it.
 
   Args:
     model: batched ClothModel (`build_batch`).
-    positions: float [B, n, 3] or None (each garment's rest shape).
+    positions: float [B, n, 3] or None (each garment's rest shape, as `init` takes it).
     separate_iterations: as in `init` (static).
   Returns:
     batched ClothState.
   """
-  key = (separate_iterations, positions is None)
-  if key not in _INIT_JITTED:
-    if positions is None:
-      f = jax.vmap(lambda m: init(m, separate_iterations=separate_iterations))
-    else:
-      f = jax.vmap(lambda m, x: init(m, x, separate_iterations=separate_iterations))
-    _INIT_JITTED[key] = jax.jit(f)
-  f = _INIT_JITTED[key]
-  return f(model) if positions is None else f(model, positions)
+  x = model.rest_positions if positions is None else positions
+  return _init_batch_fn(int(separate_iterations))(model, x)
 
 
 def rollout_with_retry(model, state, controls, *, chunk_steps: int = 20, record_every: int = 1,
