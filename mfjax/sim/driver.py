@@ -13,17 +13,13 @@ from mfjax.sim.model import with_capacity
 from mfjax.sim.state import OVERFLOW_BITS, init
 from mfjax.sim.step import rollout
 
-_JITTED = {}
 
-
+@functools.lru_cache(maxsize=None)
 def _jitted(batched: bool, record_every: int, self_collision: bool):
-  key = (batched, record_every, self_collision)
-  if key not in _JITTED:
-    f = lambda m, s, c: rollout(m, s, c, record_every, self_collision)
-    if batched:
-      f = jax.vmap(f, in_axes=(0, 0, 1))
-    _JITTED[key] = jax.jit(f)
-  return _JITTED[key]
+  f = lambda m, s, c: rollout(m, s, c, record_every, self_collision)
+  if batched:
+    f = jax.vmap(f, in_axes=(0, 0, 1))
+  return jax.jit(f)
 
 
 @functools.lru_cache(maxsize=None)
