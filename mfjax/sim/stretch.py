@@ -189,16 +189,20 @@ def coloured_sweep(x: jax.Array, w: jax.Array, nbr: jax.Array, rest: jax.Array,
   Returns:
     (x float32 [3, V], lam float32 [C, V]).
   """
-  def colour(x, t):
-    j, r, m, l = t
+  # The colours run as an unrolled Python loop (C is static and small): a `lax.scan` over
+  # them is a device loop whose per-trip overhead dominates these small passes (on the
+  # CPU the unrolled sweep was 1.2x faster; the numbers are the same).
+  lams = []
+  for k in range(nbr.shape[0]):
+    j = nbr[k]
     d = x[:, j] - x
     dist = safe_norm(d, axis=0)
-    c = dist - r
+    c = dist - rest[k]
     soft = (c < 0.0) & (compression_tilde > 0.0)
     denom = w + w[j] + alpha_tilde + jnp.where(soft, compression_tilde, 0.0)
-    active = m & (denom > 0.0)
-    num = c - jnp.where(soft, 0.0, alpha_tilde * l)
+    active = mask[k] & (denom > 0.0)
+    num = c - jnp.where(soft, 0.0, alpha_tilde * lam[k])
     dlam = jnp.where(active, num / jnp.where(active, denom, 1.0), 0.0)
-    return x + (w * dlam / dist)[None] * d, l + dlam
-
-  return jax.lax.scan(colour, x, (nbr, rest, mask, lam))
+    x = x + (w * dlam / dist)[None] * d
+    lams.append(lam[k] + dlam)
+  return x, jnp.stack(lams)
