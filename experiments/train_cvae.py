@@ -59,10 +59,19 @@ def parse_args(argv=None):
                                                "unseen phrasing (+ --data texts) and exit")
     p.add_argument("--eval-z-scale", type=float, default=1.0)
     p.add_argument("--export-dtype", default="float32", choices=["float32", "bfloat16"])
+    p.add_argument("--init-from", help="saved CVAE stem (e.g. data/checkpoints/cvae) whose "
+                                       "parameters and model config start a fresh run "
+                                       "(fine-tuning); ignored when the run resumes")
     return p.parse_args(argv)
 
 
 def model_config(args) -> CVAEConfig:
+    if args.init_from:
+        from mfjax.models import checkpoint as model_ckpt
+        if json.loads(args.model_override):
+            raise SystemExit("train_cvae: --init-from takes the model config from the saved "
+                             "CVAE; drop --model-override")
+        return model_ckpt.load_cvae(args.init_from)[1]
     cfg = PRESETS[args.model]
     over = json.loads(args.model_override)
     if over:
@@ -121,7 +130,8 @@ def main(argv=None) -> int:
         mc = model_config(args)
         state = cvae.train(args.data, workdir, mc, train_config(args), encoder=encoder,
                            progress=not args.no_progress,
-                           max_seconds=None if args.max_minutes is None else 60 * args.max_minutes)
+                           max_seconds=None if args.max_minutes is None else 60 * args.max_minutes,
+                           init_from=args.init_from)
         params = state.params
         if args.export_dtype != "float32":
             model_ckpt.save_params(workdir / f"cvae_{args.export_dtype}", params, mc,

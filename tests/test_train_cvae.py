@@ -270,3 +270,22 @@ def test_time_limit_stops_with_a_checkpoint(subset_root, full_run, tmp_path):
     assert (tmp_path / "t" / "cvae.safetensors").is_file()
     log = [json.loads(l) for l in (tmp_path / "t" / "metrics.jsonl").read_text().splitlines()]
     assert log[-1]["event"] == "stopped" and log[-1]["step"] == 1
+
+
+def test_init_from_a_saved_cvae_fine_tunes_it(subset_root, full_run, tmp_path):
+    """--init-from starts a fresh run from exported parameters: after one step the model
+    is one optimiser step (<= lr per parameter, Adam) from the saved one, far nearer than
+    a random init; a saved CVAE of another config is refused by name."""
+    wd, trained = full_run
+    st = cvae.train(subset_root, tmp_path / "ft", TINY, FIT, encoder=BagOfWordsEncoder(),
+                    progress=False, max_seconds=0.0, init_from=wd / "cvae")
+    assert int(st.step) == 1
+    gap = lambda a, b: max(float(np.max(np.abs(np.asarray(x) - np.asarray(y))))
+                           for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+    assert gap(st.params, trained.params) <= 1.5 * FIT.lr
+    fresh = cvae.init_params(TINY, jax.random.key(FIT.seed + 1))
+    assert gap(fresh, trained.params) > 20 * FIT.lr
+    other = dataclasses.replace(TINY, latent_dim=TINY.latent_dim + 1)
+    with pytest.raises(ValueError, match="init_from .* differs"):
+        cvae.train(subset_root, tmp_path / "bad", other, FIT, encoder=BagOfWordsEncoder(),
+                   progress=False, max_seconds=0.0, init_from=wd / "cvae")

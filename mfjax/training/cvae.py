@@ -341,9 +341,12 @@ def make_trainer(model_config: CVAEConfig, tc: TrainConfig, trajectories: np.nda
     return Trainer(c, tc, mesh, opt, data, r)
 
 
-def init_state(trainer: Trainer, key: jax.Array | None = None) -> TrainState:
+def init_state(trainer: Trainer, key: jax.Array | None = None,
+               params: Any = None) -> TrainState:
+    """A fresh train state: step 0, `params` (default: a random init) and their optimiser
+    state, replicated over the trainer's mesh."""
     key = jax.random.key(trainer.train_config.seed + 1) if key is None else key
-    params = init_params(trainer.model_config, key)
+    params = init_params(trainer.model_config, key) if params is None else params
     state = TrainState(jnp.zeros((), jnp.int32), params, trainer.optimizer.init(params))
     return jax.device_put(state, mesh_lib.replicated(trainer.mesh))
 
@@ -360,13 +363,17 @@ def train(data_root: str | Path, workdir: str | Path, model_config: CVAEConfig,
           tc: TrainConfig, encoder=None, devices: Sequence[jax.Device] | None = None,
           progress: bool = True, on_step: Callable[[int, dict], None] | None = None,
           extra_config: dict[str, Any] | None = None,
-          max_seconds: float | None = None) -> TrainState:
+          max_seconds: float | None = None,
+          init_from: str | Path | None = None) -> TrainState:
     """Trains (or resumes) a CVAE run in `workdir` on the train split of `data_root`.
 
     `encoder.encode(texts) -> [U, D]` embeds the instructions (default MiniLM).
     `on_step(step, metrics)` is called after every step (step = steps done).
     `max_seconds`: stop early (checkpoint + export at the step reached) once this much
     wall time has passed since the start of the loop; a later call resumes from there.
+    `init_from`: a saved CVAE (`models.checkpoint` stem, e.g. the shipped one) whose
+    parameters start a fresh run (fine-tuning; its config must equal `model_config`). A
+    run that resumes from its own checkpoint ignores it.
     Writes workdir/config.json, workdir/checkpoints/, workdir/metrics.jsonl and at the
     end workdir/cvae.safetensors + cvae.json (the exportable parameters).
     """
@@ -383,10 +390,18 @@ def train(data_root: str | Path, workdir: str | Path, model_config: CVAEConfig,
     config = {"model": model_config.to_dict(), "train": tc.to_dict(),
               "data": str(Path(data_root).absolute()), "num_train_records": len(ds),
               "text_encoder": getattr(encoder, "name", type(encoder).__name__)}
+    if init_from is not None:
+        config["init_from"] = str(init_from)
     config.update(extra_config or {})
     ckpt.write_config(config, ignore=("data",))
     metrics = MetricsWriter(workdir / "metrics.jsonl")
-    state = init_state(trainer)
+    start_params = None
+    if init_from is not None and ckpt.latest_step() is None:
+        start_params, start_config = model_ckpt.load_cvae(init_from)
+        if start_config != model_config:
+            raise ValueError(f"init_from {init_from}: its CVAEConfig differs from the run's "
+                             f"({start_config} vs {model_config})")
+    state = init_state(trainer, params=start_params)
     restored = ckpt.restore(state)
     start = 0
     if restored is not None:
