@@ -283,6 +283,11 @@ def test_init_from_a_saved_cvae_fine_tunes_it(subset_root, full_run, tmp_path):
     gap = lambda a, b: max(float(np.max(np.abs(np.asarray(x) - np.asarray(y))))
                            for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
     assert gap(st.params, trained.params) <= 1.5 * FIT.lr
+    # Resuming it needs no --init-from, and the run's config still records its start.
+    st2 = cvae.train(subset_root, tmp_path / "ft", TINY, FIT, encoder=BagOfWordsEncoder(),
+                     progress=False, max_seconds=0.0)
+    assert int(st2.step) == 2
+    assert CheckpointManager(tmp_path / "ft").read_config()["init_from"] == str(wd / "cvae")
     fresh = cvae.init_params(TINY, jax.random.key(FIT.seed + 1))
     assert gap(fresh, trained.params) > 20 * FIT.lr
     other = dataclasses.replace(TINY, latent_dim=TINY.latent_dim + 1)
