@@ -71,7 +71,7 @@ def model_config(args) -> CVAEConfig:
         if json.loads(args.model_override):
             raise SystemExit("train_cvae: --init-from takes the model config from the saved "
                              "CVAE; drop --model-override")
-        return model_ckpt.load_cvae(args.init_from)[1]
+        return model_ckpt.cvae_config(args.init_from)
     cfg = PRESETS[args.model]
     over = json.loads(args.model_override)
     if over:

@@ -109,11 +109,17 @@ def load_params(path: str | Path, init_fn: Callable[[jax.Array], Any]) -> Any:
     return unflatten_dict(out, sep="/")
 
 
-def load_cvae(path: str | Path):
-    """(params, CVAEConfig) of a saved trajectory CVAE."""
-    from mfjax.models.trajectory_cvae import CVAEConfig, init_params
+def cvae_config(path: str | Path):
+    """The CVAEConfig of a saved trajectory CVAE (its JSON only; the parameters unread)."""
+    from mfjax.models.trajectory_cvae import CVAEConfig
     info = read_config(path)
     if info.get("config_class") != "CVAEConfig":
         raise ValueError(f"{path}: holds a {info.get('config_class')!r}, not a CVAEConfig")
-    config = CVAEConfig.from_dict(info["config"])
+    return CVAEConfig.from_dict(info["config"])
+
+
+def load_cvae(path: str | Path):
+    """(params, CVAEConfig) of a saved trajectory CVAE."""
+    from mfjax.models.trajectory_cvae import init_params
+    config = cvae_config(path)
     return load_params(path, lambda k: init_params(config, k)), config

@@ -392,8 +392,10 @@ def train(data_root: str | Path, workdir: str | Path, model_config: CVAEConfig,
               "text_encoder": getattr(encoder, "name", type(encoder).__name__)}
     if init_from is not None:
         config["init_from"] = str(init_from)
-    elif ckpt.config_path.exists():  # a resumed fine-tune keeps its record of the start
-        config["init_from"] = ckpt.read_config().get("init_from")
+    elif ckpt.config_path.exists():
+        previous = ckpt.read_config()
+        if "init_from" in previous:  # a resumed fine-tune keeps its record of the start
+            config["init_from"] = previous["init_from"]
     config.update(extra_config or {})
     ckpt.write_config(config, ignore=("data", "init_from"))
     metrics = MetricsWriter(workdir / "metrics.jsonl")
