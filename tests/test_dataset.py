@@ -72,6 +72,37 @@ def test_round_trip(dataset_root, records):
     assert man["dims"] == {"F": 21, "N": N_POINTS, "K": 8, "P": 8}
 
 
+def test_several_roots_read_as_one_dataset(dataset_root, tmp_path, records):
+    other_records = _records(n=7, seed=11)
+    other = str(tmp_path / "b")
+    write_dataset(other, other_records, dict(CONFIG, seed=11), records_per_shard=3)
+    both = TrajectoryDataset([dataset_root, other], "all")
+    assert len(both) == len(records) + len(other_records)
+    assert both.roots == (dataset_root, other)
+    want = np.stack([np.asarray(r["trajectory"]) for r in list(records) + other_records])
+    np.testing.assert_array_equal(both.field("trajectory"), want)
+    assert list(both.task_id) == [r["task_id"] for r in list(records) + other_records]
+    # each root keeps its own split: the train split is the union of the two train splits
+    tr = TrajectoryDataset([dataset_root, other], "train")
+    assert len(tr) == len(TrajectoryDataset(dataset_root, "train")) + len(
+        TrajectoryDataset(other, "train"))
+    np.testing.assert_array_equal(tr.get([len(tr) - 1])["trajectory"][0],
+                                  TrajectoryDataset(other, "train").get(-1)["trajectory"])
+    with pytest.raises(ValueError, match="given twice"):
+        TrajectoryDataset([dataset_root, os.path.join(dataset_root, ".")], "all")
+    with pytest.raises(ValueError, match="no dataset root"):
+        TrajectoryDataset([], "all")
+    copy = str(tmp_path / "copy")
+    shutil.copytree(dataset_root, copy)
+    with pytest.raises(ValueError, match="same generation config"):
+        TrajectoryDataset([dataset_root, copy], "all")
+    wide = str(tmp_path / "wide")
+    write_dataset(wide, synthetic_records(4, 5, num_points=2 * N_POINTS),
+                  dict(CONFIG, seed=5), records_per_shard=4)
+    with pytest.raises(ValueError, match="differ in their dims"):
+        TrajectoryDataset([dataset_root, wide], "all")
+
+
 def test_split_disjoint_and_configurable(dataset_root, tmp_path, records):
     tr, te = TrajectoryDataset(dataset_root, "train"), TrajectoryDataset(dataset_root, "test")
     assert len(tr) + len(te) == len(records) and len(te) > 0 and len(tr) > 0

@@ -294,3 +294,17 @@ def test_init_from_a_saved_cvae_fine_tunes_it(subset_root, full_run, tmp_path):
     with pytest.raises(ValueError, match="init_from .* differs"):
         cvae.train(subset_root, tmp_path / "bad", other, FIT, encoder=BagOfWordsEncoder(),
                    progress=False, max_seconds=0.0, init_from=wd / "cvae")
+
+
+def test_training_on_two_dataset_roots_reads_both(subset_root, data_root, tmp_path):
+    """--data A,B trains on the union of the two train splits and records both roots."""
+    from mfjax.training.cli import data_roots_arg
+    assert data_roots_arg(f"{subset_root}, {data_root}") == [str(subset_root), str(data_root)]
+    assert data_roots_arg(str(subset_root)) == str(subset_root)
+    st = cvae.train([subset_root, data_root], tmp_path / "two", TINY, FIT,
+                    encoder=BagOfWordsEncoder(), progress=False, max_seconds=0.0)
+    assert int(st.step) == 1
+    config = CheckpointManager(tmp_path / "two").read_config()
+    assert config["data"] == [str(Path(subset_root).absolute()), str(Path(data_root).absolute())]
+    assert config["num_train_records"] == (len(TrajectoryDataset(str(subset_root), "train"))
+                                           + len(TrajectoryDataset(str(data_root), "train")))

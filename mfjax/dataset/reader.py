@@ -27,11 +27,53 @@ def load_manifest(root: str) -> dict[str, Any]:
     return manifest
 
 
+def dataset_roots(root: str | os.PathLike | Sequence[str | os.PathLike]) -> tuple[str, ...]:
+    """The dataset directories named by `root`: one path, or a sequence of them.
+
+    ValueError if there are none, or if one directory is named twice (its records would
+    count double).
+    """
+    roots = ([os.fspath(root)] if isinstance(root, (str, os.PathLike))
+             else [os.fspath(r) for r in root])
+    if not roots:
+        raise ValueError("no dataset root given")
+    seen: dict[str, str] = {}
+    for r in roots:
+        key = os.path.realpath(r)
+        if key in seen:
+            raise ValueError(f"dataset {r!r} is given twice (as {seen[key]!r} too)")
+        seen[key] = r
+    return tuple(roots)
+
+
+def absolute_roots(root) -> str | list[str]:
+    """`root` (one dataset directory or several) as absolute paths, for a run's config."""
+    roots = [os.path.abspath(r) for r in dataset_roots(root)]
+    return roots[0] if len(roots) == 1 else roots
+
+
+def _check_compatible(roots: Sequence[str], manifests: Sequence[dict[str, Any]]) -> None:
+    """ValueError naming the roots whose records cannot share one reader: other dims (N, F,
+    K, P, ...), or the same generation config and seed (the same records twice)."""
+    first = manifests[0]
+    for r, m in zip(roots[1:], manifests[1:]):
+        if dict(m["dims"]) != dict(first["dims"]):
+            raise ValueError(f"datasets {roots[0]!r} and {r!r} differ in their dims "
+                             f"({first['dims']} vs {m['dims']}); regenerate one to match")
+        if (m.get("config_sha256") is not None
+                and m.get("config_sha256") == first.get("config_sha256")
+                and m.get("seed") == first.get("seed")):
+            raise ValueError(f"datasets {roots[0]!r} and {r!r} have the same generation config "
+                             "and seed: they hold the same records")
+
+
 class TrajectoryDataset:
-    """The records of one split of a dataset root, read lazily through memory maps.
+    """The records of one split of one or more dataset roots, read lazily through memory maps.
 
     Args:
-      root: a dataset directory written by `ShardWriter` / `write_dataset`.
+      root: a dataset directory written by `ShardWriter` / `write_dataset`, or a sequence of
+        them with equal dims (their records are concatenated in order; each keeps the
+        train/test split it was written with).
       split: "train", "test" or "all".
 
     `get(i)` returns one record (arrays without a batch axis, strings as `str`);
@@ -42,20 +84,26 @@ class TrajectoryDataset:
     >= `num_vertices` zero).
     """
 
-    def __init__(self, root: str, split: str = "train"):
+    def __init__(self, root: str | os.PathLike | Sequence[str | os.PathLike],
+                 split: str = "train"):
         if split not in fmt.SPLITS + ("all",):
             raise ValueError(f"split must be 'train', 'test' or 'all', got {split!r}")
-        self.root = os.fspath(root)
+        self.roots = dataset_roots(root)
+        self.root = ", ".join(self.roots)
         self.split = split
-        self.manifest = load_manifest(self.root)
+        self.manifests = [load_manifest(r) for r in self.roots]
+        self.manifest = self.manifests[0]
         self.dims = dict(self.manifest["dims"])
+        _check_compatible(self.roots, self.manifests)
         self.array_fields = fmt.array_fields(self.dims)
-        self._shards = self.manifest["shards"]
+        # (root, shard info) over every root in order: the records of root 0, then root 1, ...
+        self._shards = [(r, info) for r, m in zip(self.roots, self.manifests)
+                        for info in m["shards"]]
         self._maps: dict[int, dict[str, np.ndarray]] = {}
         shard_of, row_of = [], []
         strings: dict[str, list[str]] = {k: [] for k in fmt.STRING_FIELDS}
-        for s, info in enumerate(self._shards):
-            with open(os.path.join(self.root, info["path"], "strings.json"), "rb") as f:
+        for s, (r_root, info) in enumerate(self._shards):
+            with open(os.path.join(r_root, info["path"], "strings.json"), "rb") as f:
                 sstr = json.loads(f.read())
             for r in range(int(info["num_records"])):
                 if split == "all" or sstr["split"][r] == split:
@@ -90,7 +138,8 @@ class TrajectoryDataset:
     def _arrays(self, shard: int) -> dict[str, np.ndarray]:
         m = self._maps.get(shard)
         if m is None:
-            d = os.path.join(self.root, self._shards[shard]["path"])
+            r_root, info = self._shards[shard]
+            d = os.path.join(r_root, info["path"])
             m = {name: np.load(os.path.join(d, f"{name}.npy"), mmap_mode="r", allow_pickle=False)
                  for name in self.array_fields}
             self._maps[shard] = m

@@ -11,6 +11,14 @@ import dataclasses
 from typing import Iterable
 
 
+def data_roots_arg(text: str) -> str | list[str]:
+    """--data's value: one dataset root, or several joined by commas (a list)."""
+    roots = [t.strip() for t in text.split(",") if t.strip()]
+    if not roots:
+        raise argparse.ArgumentTypeError(f"no dataset root in {text!r}")
+    return roots[0] if len(roots) == 1 else roots
+
+
 def add_run_args(p: argparse.ArgumentParser, config_cls: type, presets: Iterable[str],
                  model_help: str) -> None:
     """Adds data/run/optimiser/bookkeeping/evaluation options to `p`.
@@ -20,7 +28,9 @@ def add_run_args(p: argparse.ArgumentParser, config_cls: type, presets: Iterable
       become the options' defaults).
     """
     d = {f.name: f.default for f in dataclasses.fields(config_cls)}
-    p.add_argument("--data", help="dataset root (mfjax.dataset format)")
+    p.add_argument("--data", type=data_roots_arg,
+                   help="dataset root (mfjax.dataset format), or several joined by commas "
+                        "(DIR1,DIR2: their records are concatenated, each keeping its split)")
     p.add_argument("--workdir", help="run directory (checkpoints, metrics, config)")
     p.add_argument("--steps", type=int, default=d["steps"])
     p.add_argument("--batch-size", type=int, default=d["batch_size"], help="global batch size")

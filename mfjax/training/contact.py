@@ -39,6 +39,7 @@ import optax
 from mfjax.training.optim import TrainState
 
 from mfjax.control import contact as contact_sel
+from mfjax.dataset.reader import absolute_roots
 from mfjax.models import contact_cvae as cc
 from mfjax.training import mesh as mesh_lib
 from mfjax.training.checkpoint import CheckpointManager
@@ -173,9 +174,9 @@ def train_step(state: TrainState, data: dict[str, jax.Array], idx: jax.Array, *,
 
 def _load_records(data_root, split: str) -> dict[str, np.ndarray]:
     from mfjax.dataset import TrajectoryDataset
-    ds = TrajectoryDataset(str(data_root), split)
+    ds = TrajectoryDataset(data_root, split)
     if len(ds) == 0:
-        raise ValueError(f"{data_root}: the {split!r} split is empty")
+        raise ValueError(f"{ds.root}: the {split!r} split is empty")
     return {"traj": np.asarray(ds.field("trajectory"), np.float32),
             "paths": np.asarray(ds.field("grasp_paths"), np.float32),
             "active": np.asarray(ds.field("grasp_active"), bool),
@@ -232,7 +233,7 @@ def train(data_root: str | Path | None, workdir: str | Path, model_config: cc.Co
                          tc.decay)
     ckpt = CheckpointManager(workdir, save_every=tc.save_every)
     ckpt.write_config({"model": model_config.to_dict(), "train": tc.to_dict(),
-                       "data": str(Path(data_root).absolute()) if data_root else "<memory>",
+                       "data": absolute_roots(data_root) if data_root else "<memory>",
                        "num_train_records": r}, ignore=("data",))
     metrics = MetricsWriter(workdir / "metrics.jsonl")
     params = jax.jit(cc.init_params, static_argnums=(0, 2))(

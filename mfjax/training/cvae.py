@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from mfjax.dataset.reader import absolute_roots
 from mfjax.training.optim import TrainState
 
 from mfjax.models.trajectory_cvae import (CVAEConfig, TrajectoryCVAE, init_params,
@@ -351,21 +352,24 @@ def init_state(trainer: Trainer, key: jax.Array | None = None,
     return jax.device_put(state, mesh_lib.replicated(trainer.mesh))
 
 
-def load_split(root: str | Path, split: str):
+def load_split(root, split: str):
+    """The `split` records of `root` (a dataset directory or a sequence of them)."""
     from mfjax.dataset import TrajectoryDataset
-    ds = TrajectoryDataset(str(root), split)
+    ds = TrajectoryDataset(root, split)
     if len(ds) == 0:
-        raise ValueError(f"{root}: the {split!r} split is empty")
+        raise ValueError(f"{ds.root}: the {split!r} split is empty")
     return ds
 
 
-def train(data_root: str | Path, workdir: str | Path, model_config: CVAEConfig,
+def train(data_root: str | Path | Sequence[str | Path], workdir: str | Path,
+          model_config: CVAEConfig,
           tc: TrainConfig, encoder=None, devices: Sequence[jax.Device] | None = None,
           progress: bool = True, on_step: Callable[[int, dict], None] | None = None,
           extra_config: dict[str, Any] | None = None,
           max_seconds: float | None = None,
           init_from: str | Path | None = None) -> TrainState:
-    """Trains (or resumes) a CVAE run in `workdir` on the train split of `data_root`.
+    """Trains (or resumes) a CVAE run in `workdir` on the train split of `data_root` (one
+    dataset directory, or a sequence of them whose train splits are concatenated).
 
     `encoder.encode(texts) -> [U, D]` embeds the instructions (default MiniLM).
     `on_step(step, metrics)` is called after every step (step = steps done).
@@ -388,7 +392,7 @@ def train(data_root: str | Path, workdir: str | Path, model_config: CVAEConfig,
     trainer = make_trainer(model_config, tc, traj, pool, devices)
     ckpt = CheckpointManager(workdir, save_every=tc.save_every)
     config = {"model": model_config.to_dict(), "train": tc.to_dict(),
-              "data": str(Path(data_root).absolute()), "num_train_records": len(ds),
+              "data": absolute_roots(data_root), "num_train_records": len(ds),
               "text_encoder": getattr(encoder, "name", type(encoder).__name__)}
     if init_from is not None:
         config["init_from"] = str(init_from)
