@@ -3,6 +3,7 @@
   python -m experiments.train_contact --data DIR --workdir DIR [--steps N] [--batch-size B]
   python -m experiments.train_contact --data DIR --workdir DIR --eval-only
   python -m experiments.train_contact --synthetic 400 --workdir DIR   # no dataset needed
+  python -m experiments.train_contact --data DIR --workdir DIR --init-from data/checkpoints/contact
 
 Runs data-parallel over every local device (batch sharded, parameters replicated);
 restarts from the latest checkpoint in --workdir with the same data order. Writes
@@ -52,6 +53,9 @@ def parse_args(argv=None):
     p.add_argument("--eval-starts", default="0,10",
                    help="segment start frames scored (0: where the closed loop chooses its "
                         "contacts; 10: mid-fold); eval.json also reports each alone")
+    p.add_argument("--init-from", help="saved contact model stem (e.g. data/checkpoints/contact) "
+                                       "whose parameters and model config start a fresh run "
+                                       "(fine-tuning); ignored when the run resumes")
     p.add_argument("--nms-min-neighbors", type=int,
                    help="default: 10 (MetaFold) scaled by num_points / 2048")
     return p.parse_args(argv)
@@ -59,6 +63,11 @@ def parse_args(argv=None):
 
 def model_config(args):
     from mfjax.models import contact_cvae as cc
+    if args.init_from:
+        if json.loads(args.model_override):
+            raise SystemExit("train_contact: --init-from takes the model config from the saved "
+                             "model; drop --model-override")
+        return cc.load_contact(args.init_from)[1]
     preset = PRESETS[args.model]
     if preset == "tiny":
         cfg = cc.tiny_config(args.num_points)
@@ -105,7 +114,8 @@ def main(argv=None) -> int:
             start0_prob=args.start0_prob)
         limit = None if args.max_minutes is None else 60.0 * args.max_minutes
         state = tr.train(args.data, workdir, mc, tc, records=train_recs,
-                         progress=not args.no_progress, time_limit_s=limit)
+                         progress=not args.no_progress, time_limit_s=limit,
+                         init_from=args.init_from)
         params = state.params
     if args.no_eval:
         return 0

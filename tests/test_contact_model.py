@@ -237,6 +237,36 @@ def test_train_resume_equals_uninterrupted(tmp_path):
                  records=recs, progress=False)
 
 
+def test_init_from_a_saved_contact_model_fine_tunes_it(tmp_path):
+    """init_from starts a fresh run from a saved model: after one step it is one optimiser
+    step (<= lr per parameter, Adam) from the saved parameters, far nearer than the random
+    init; a resume needs no init_from and keeps it in config.json; another config is
+    refused by name."""
+    cfg = cc.tiny_config(128, sa_levels=cc.tiny_config(128).sa_levels)
+    recs = tr.records_from_list(synthetic_records(8, seed=0, num_points=128))
+    tc = tr.ContactTrainConfig(steps=6, batch_size=4, save_every=100, log_every=1,
+                               warmup_steps=1, lr=1e-3)
+    base = tr.train(None, tmp_path / "base", cfg, tc, records=recs, progress=False)
+    saved = jax.device_get(base.params)
+    gap = lambda a, b: max(float(np.max(np.abs(np.asarray(x) - np.asarray(y))))
+                           for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+    ft = tr.train(None, tmp_path / "ft", cfg, tc, records=recs, progress=False,
+                  time_limit_s=0.0, init_from=tmp_path / "base" / "contact")
+    assert int(ft.step) == 1
+    assert gap(ft.params, saved) <= 1.5 * tc.lr
+    fresh = cc.init_params(cfg, jax.random.key(tc.seed + 1), 128)
+    assert gap(fresh, saved) > 3 * tc.lr
+    again = tr.train(None, tmp_path / "ft", cfg, tc, records=recs, progress=False,
+                     time_limit_s=0.0)
+    assert int(again.step) == 2
+    config = json.loads((tmp_path / "ft" / "config.json").read_text())
+    assert config["init_from"] == str(tmp_path / "base" / "contact")
+    other = dataclasses.replace(cfg, latent_dim=cfg.latent_dim + 1)
+    with pytest.raises(ValueError, match="init_from .* differs"):
+        tr.train(None, tmp_path / "bad", other, tc, records=recs, progress=False,
+                 time_limit_s=0.0, init_from=tmp_path / "base" / "contact")
+
+
 def test_benchmark_ensemble_reports(setup):
     cfg, params, _ = setup
     r = ct.benchmark_ensemble(num_samples=8, num_points=N, repeats=2, params=params, config=cfg)

@@ -209,9 +209,14 @@ def train(data_root: str | Path | None, workdir: str | Path, model_config: cc.Co
           tc: ContactTrainConfig, devices: Sequence[jax.Device] | None = None,
           progress: bool = True, records: dict[str, np.ndarray] | None = None,
           on_step: Callable[[int, dict], None] | None = None,
-          time_limit_s: float | None = None) -> TrainState:
+          time_limit_s: float | None = None,
+          init_from: str | Path | None = None) -> TrainState:
     """Trains (or resumes) a contact-model run in `workdir` on the train split of
     `data_root` (or on in-memory `records` with "traj", "paths", "active").
+
+    `init_from`: a saved contact model (`cc.save_contact` stem, e.g. the shipped one)
+    whose parameters start a fresh run (fine-tuning; its config must equal
+    `model_config`). A run that resumes from its own checkpoint ignores it.
 
     With `time_limit_s`, training stops (checkpointed, exported) after the first step
     that ends past the limit; running again with the same settings resumes.
@@ -232,12 +237,26 @@ def train(data_root: str | Path | None, workdir: str | Path, model_config: cc.Co
     opt = make_optimizer(tc.lr, tc.steps, tc.warmup_steps, tc.weight_decay, tc.clip_norm,
                          tc.decay)
     ckpt = CheckpointManager(workdir, save_every=tc.save_every)
-    ckpt.write_config({"model": model_config.to_dict(), "train": tc.to_dict(),
-                       "data": absolute_roots(data_root) if data_root else "<memory>",
-                       "num_train_records": r}, ignore=("data",))
+    config = {"model": model_config.to_dict(), "train": tc.to_dict(),
+              "data": absolute_roots(data_root) if data_root else "<memory>",
+              "num_train_records": r}
+    if init_from is not None:
+        config["init_from"] = str(init_from)
+    elif ckpt.config_path.exists():
+        previous = ckpt.read_config()
+        if "init_from" in previous:  # a resumed fine-tune keeps its record of the start
+            config["init_from"] = previous["init_from"]
+    ckpt.write_config(config, ignore=("data", "init_from"))
     metrics = MetricsWriter(workdir / "metrics.jsonl")
-    params = jax.jit(cc.init_params, static_argnums=(0, 2))(
-        model_config, jax.random.key(tc.seed + 1), records["traj"].shape[2])
+    if init_from is not None and ckpt.latest_step() is None:
+        params, start_config = cc.load_contact(init_from)
+        if start_config != model_config:
+            raise ValueError(f"init_from {init_from}: its ContactConfig differs from the "
+                             f"run's ({start_config} vs {model_config})")
+        params = jax.tree.map(jnp.asarray, params)
+    else:
+        params = jax.jit(cc.init_params, static_argnums=(0, 2))(
+            model_config, jax.random.key(tc.seed + 1), records["traj"].shape[2])
     state = TrainState(jnp.zeros((), jnp.int32), params, opt.init(params))
     state = jax.device_put(state, mesh_lib.replicated(mesh))
     restored = ckpt.restore(state)
