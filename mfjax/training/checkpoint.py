@@ -59,6 +59,15 @@ class CheckpointManager:
     def read_config(self) -> dict[str, Any]:
         return json.loads(self.config_path.read_text())
 
+    def start_record(self, init_from) -> dict[str, str]:
+        """{"init_from": stem} for config.json when a run starts from saved parameters
+        (fine-tuning), or when it resumes such a run (which then needs no init_from)."""
+        if init_from is not None:
+            return {"init_from": str(init_from)}
+        if self.config_path.exists() and "init_from" in self.read_config():
+            return {"init_from": self.read_config()["init_from"]}
+        return {}
+
     def latest_step(self) -> int | None:
         return self._mgr.latest_step()
 

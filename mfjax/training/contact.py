@@ -240,12 +240,7 @@ def train(data_root: str | Path | None, workdir: str | Path, model_config: cc.Co
     config = {"model": model_config.to_dict(), "train": tc.to_dict(),
               "data": absolute_roots(data_root) if data_root else "<memory>",
               "num_train_records": r}
-    if init_from is not None:
-        config["init_from"] = str(init_from)
-    elif ckpt.config_path.exists():
-        previous = ckpt.read_config()
-        if "init_from" in previous:  # a resumed fine-tune keeps its record of the start
-            config["init_from"] = previous["init_from"]
+    config.update(ckpt.start_record(init_from))
     ckpt.write_config(config, ignore=("data", "init_from"))
     metrics = MetricsWriter(workdir / "metrics.jsonl")
     if init_from is not None and ckpt.latest_step() is None:

@@ -394,12 +394,7 @@ def train(data_root: str | Path | Sequence[str | Path], workdir: str | Path,
     config = {"model": model_config.to_dict(), "train": tc.to_dict(),
               "data": absolute_roots(data_root), "num_train_records": len(ds),
               "text_encoder": getattr(encoder, "name", type(encoder).__name__)}
-    if init_from is not None:
-        config["init_from"] = str(init_from)
-    elif ckpt.config_path.exists():
-        previous = ckpt.read_config()
-        if "init_from" in previous:  # a resumed fine-tune keeps its record of the start
-            config["init_from"] = previous["init_from"]
+    config.update(ckpt.start_record(init_from))
     config.update(extra_config or {})
     ckpt.write_config(config, ignore=("data", "init_from"))
     metrics = MetricsWriter(workdir / "metrics.jsonl")
