@@ -67,7 +67,7 @@ def model_config(args):
         if json.loads(args.model_override):
             raise SystemExit("train_contact: --init-from takes the model config from the saved "
                              "model; drop --model-override")
-        return cc.load_contact(args.init_from)[1]
+        return cc.contact_config(args.init_from)
     preset = PRESETS[args.model]
     if preset == "tiny":
         cfg = cc.tiny_config(args.num_points)

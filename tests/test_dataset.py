@@ -96,6 +96,10 @@ def test_several_roots_read_as_one_dataset(dataset_root, tmp_path, records):
     shutil.copytree(dataset_root, copy)
     with pytest.raises(ValueError, match="same generation config"):
         TrajectoryDataset([dataset_root, copy], "all")
+    other_copy = str(tmp_path / "other_copy")
+    shutil.copytree(other, other_copy)
+    with pytest.raises(ValueError, match="same generation config"):  # not only against root 0
+        TrajectoryDataset([dataset_root, other, other_copy], "all")
     wide = str(tmp_path / "wide")
     write_dataset(wide, synthetic_records(4, 5, num_points=2 * N_POINTS),
                   dict(CONFIG, seed=5), records_per_shard=4)

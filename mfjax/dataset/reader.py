@@ -54,17 +54,21 @@ def absolute_roots(root) -> str | list[str]:
 
 def _check_compatible(roots: Sequence[str], manifests: Sequence[dict[str, Any]]) -> None:
     """ValueError naming the roots whose records cannot share one reader: other dims (N, F,
-    K, P, ...), or the same generation config and seed (the same records twice)."""
+    K, P, ...), or the same generation config (which holds the seed: the same records
+    twice)."""
     first = manifests[0]
-    for r, m in zip(roots[1:], manifests[1:]):
+    root_of_config: dict[str, str] = {}
+    for r, m in zip(roots, manifests):
         if dict(m["dims"]) != dict(first["dims"]):
             raise ValueError(f"datasets {roots[0]!r} and {r!r} differ in their dims "
                              f"({first['dims']} vs {m['dims']}); regenerate one to match")
-        if (m.get("config_sha256") is not None
-                and m.get("config_sha256") == first.get("config_sha256")
-                and m.get("seed") == first.get("seed")):
-            raise ValueError(f"datasets {roots[0]!r} and {r!r} have the same generation config "
-                             "and seed: they hold the same records")
+        sha = m.get("config_sha256")
+        if sha is None:
+            continue
+        if sha in root_of_config:
+            raise ValueError(f"datasets {root_of_config[sha]!r} and {r!r} have the same "
+                             "generation config and seed: they hold the same records")
+        root_of_config[sha] = r
 
 
 class TrajectoryDataset:

@@ -544,13 +544,20 @@ def save_contact(path, params: Any, config: ContactConfig, dtype: str = "float32
     return model_ckpt.save_params(path, params, config, dtype=dtype, metadata=metadata)
 
 
-def load_contact(path) -> tuple[Any, ContactConfig]:
-    """(params, ContactConfig) of a saved contact model; ValueError on a file that is
-    missing, holds another model, or does not match its config."""
+def contact_config(path) -> ContactConfig:
+    """The ContactConfig of a saved contact model (its JSON only; the parameters unread);
+    ValueError on a file that is missing or holds another model."""
     from mfjax.models import checkpoint as model_ckpt
     info = model_ckpt.read_config(path)
     if info.get("config_class") != "ContactConfig":
         raise ValueError(f"{path}: holds a {info.get('config_class')!r}, not a ContactConfig")
-    config = ContactConfig.from_dict(info["config"])
+    return ContactConfig.from_dict(info["config"])
+
+
+def load_contact(path) -> tuple[Any, ContactConfig]:
+    """(params, ContactConfig) of a saved contact model; ValueError on a file that is
+    missing, holds another model, or does not match its config."""
+    from mfjax.models import checkpoint as model_ckpt
+    config = contact_config(path)
     n = config.sa_levels[0].num_points
     return model_ckpt.load_params(path, lambda k: init_params(config, k, n)), config

@@ -64,9 +64,8 @@ class CheckpointManager:
         (fine-tuning), or when it resumes such a run (which then needs no init_from)."""
         if init_from is not None:
             return {"init_from": str(init_from)}
-        if self.config_path.exists() and "init_from" in self.read_config():
-            return {"init_from": self.read_config()["init_from"]}
-        return {}
+        previous = self.read_config() if self.config_path.exists() else {}
+        return {"init_from": previous["init_from"]} if "init_from" in previous else {}
 
     def latest_step(self) -> int | None:
         return self._mgr.latest_step()
