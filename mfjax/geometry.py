@@ -169,3 +169,10 @@ def safe_normalize(v: jax.Array, eps: float = 1e-8) -> jax.Array:
     sq = jnp.sum(v * v, axis=-1, keepdims=True)
     safe_sq = jnp.where(sq > eps * eps, sq, 1.0)
     return jnp.where(sq > eps * eps, v / jnp.sqrt(safe_sq), 0.0)
+
+
+def stack_height(points: jax.Array, xy: jax.Array, radius: float) -> jax.Array:
+    """Highest z among `points` [N, 3] within horizontal distance `radius` of `xy` [2]:
+    the top of the cloth stack there (the table, 0, where there is none)."""
+    d2 = jnp.sum((points[:, :2] - xy) ** 2, axis=-1)
+    return jnp.max(jnp.where(d2 < radius**2, points[:, 2], 0.0))

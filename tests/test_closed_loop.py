@@ -86,10 +86,11 @@ def test_batch_equals_single(planner, garments, stages, batch_run):
     np.testing.assert_allclose(pad["final"][0, :v], alone["final"][0, :v], atol=2e-4)
 
 
-@pytest.mark.parametrize("mode", ["no_contact", "open_loop", "next_step"])
+@pytest.mark.parametrize("mode", ["no_contact", "open_loop", "next_step", "grasp_stack"])
 def test_ablation_modes_run(planner, garments, stages, mode):
+    switch = {"grasp_stack": True} if mode == "grasp_stack" else {"mode": mode}
     cfg = LoopConfig(replan_frames=3, max_replans=2, settle_frames=1, steps_per_frame=2,
-                     num_samples=8, mode=mode)
+                     num_samples=8, **switch)
     out = episode.run_closed_loop(planner, garments[:1], stages, seed=0, config=cfg)
     assert np.all(np.isfinite(out["final"][0, : garments[0].num_vertices]))
 
@@ -219,3 +220,40 @@ def test_execute_stages_rejects_bad_input(planner, garments, stages, perfect):
     short = LOOP.replace(replan_frames=1, max_replans=1, settle_frames=0)
     with pytest.raises(ValueError, match="ends before frame 10"):
         episode.execute_stages(planner, garments, stages, config=short, oracle=oracle)
+
+
+# ------------------------------------------------------------ pinching the stack
+
+def test_pinch_points_equal_numpy():
+    from mfjax.control.closed_loop import pinch_points
+    from mfjax.folding.plans import STACK_RADIUS
+    rng = np.random.default_rng(3)
+    pts = np.concatenate([rng.uniform([-0.1, -0.1, 0.0], [0.1, 0.1, 0.0], (200, 3)),
+                          rng.uniform([-0.05, -0.1, 0.01], [0.05, 0.1, 0.04], (100, 3))]).astype(np.float32)
+    ids = rng.choice(len(pts), 16, replace=False)
+    got = np.asarray(pinch_points(jax.numpy.asarray(pts), jax.numpy.asarray(pts[ids])))
+    for k, i in enumerate(ids):
+        near = np.linalg.norm(pts[:, :2] - pts[i, :2], axis=1) < STACK_RADIUS
+        np.testing.assert_allclose(got[k, :2], pts[i, :2])
+        np.testing.assert_allclose(got[k, 2], 0.5 * pts[near, 2].max(), atol=1e-7)
+
+
+def test_a_pinch_holds_every_layer_of_a_stack():
+    """The simulator's own grasp rule: closing at a top-layer point of a stack 3 cm high
+    takes the top layer only; closing at its pinch point takes both layers."""
+    from mfjax.control.closed_loop import pinch_points
+    v, f = sim.grid_cloth(5, 5, 0.02)
+    verts = np.concatenate([v, v + np.array([0, 0, 0.03], np.float32)])
+    faces = np.concatenate([f, f + len(v)])
+    model = sim.build_model(verts, faces, sim.SimParams())
+    top = verts[len(v) + 12]  # the centre vertex of the upper sheet
+    held = {}
+    for name, at in (("point", top), ("pinch", np.asarray(pinch_points(
+            jax.numpy.asarray(verts), jax.numpy.asarray(top[None])))[0])):
+        ctrl = sim.Control(jax.numpy.asarray(np.stack([at, at + 1.0]))[None],
+                           jax.numpy.asarray([[True, False]]))
+        state, _ = sim.rollout(model, sim.init(model), ctrl)
+        owner = np.asarray(state.grasp_owner)
+        held[name] = (int((owner[:len(v)] == 0).sum()), int((owner[len(v):] == 0).sum()))
+    assert held["point"][0] == 0 and held["point"][1] >= 1
+    assert held["pinch"][0] >= 1 and held["pinch"][1] >= 1

@@ -11,6 +11,11 @@ Execution of one segment: a gripper closes on the chosen contact and follows the
 path of that point for `replan_frames` frames, its end point turned towards the contact
 model's direction (the plan's path shape — its lift — is kept). Later segments of a stage
 keep the same grasp (MetaFold's rule) and follow the new plan of the held point.
+With `LoopConfig.grasp_stack` (off by default: see its note) the gripper pinches the
+whole cloth stack at the contact, as the dataset's bottom-up grasps do: it closes at the
+contact's xy at half the height of the observed stack there (not at the observed point,
+which may lie on the top layer alone or on the bottom one), and it moves so that the
+held point follows its plan.
 
 Everything is one pure function of one garment (`fold_closed_loop`); `jit` it, and `vmap`
 it over garments for an evaluation. The ablations of the paper's Table III are switches
@@ -34,8 +39,9 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from mfjax import sim
+from mfjax import geometry, sim
 from mfjax.control import contact as contact_sel
+from mfjax.folding.plans import STACK_RADIUS
 from mfjax.models import trajectory_cvae
 
 MODES = ("full", "next_step", "no_contact", "open_loop")
@@ -62,6 +68,11 @@ class LoopConfig:
       needs `camera`).
     arm_splits: capsule push-outs of the cloth per simulator step (divides the substeps).
     camera_tile: raster tile (pixels) of the camera's z-buffer (`perception.tile_for`).
+    grasp_stack: close each gripper at half the observed stack height at its contact's xy
+      (`folding.plans.STACK_RADIUS`), so it holds every layer there as the oracle's
+      grasps do; off (the default): at the observed point itself. Session 9 measured it
+      on the shipped models (16 garments per cell): pants held-out 0.62 -> 0.75, but the
+      mean over the 8 cells of 4 categories x held-out / zero-shot fell 0.88 -> 0.85.
     record_plans: keep each stage's first plan (the CVAE's trajectory from the stage's
       first observation) in `LoopTrace.plans` (off by default: the trace stays small and
       the default loop compiles as before).
@@ -79,6 +90,7 @@ class LoopConfig:
     arm_splits: int = struct.field(pytree_node=False, default=3)
     camera_tile: int = struct.field(pytree_node=False, default=16)
     record_plans: bool = struct.field(pytree_node=False, default=False)
+    grasp_stack: bool = struct.field(pytree_node=False, default=False)
 
     def validate(self) -> "LoopConfig":
         if self.mode not in MODES:
@@ -145,6 +157,18 @@ def _segment_controls(start, waypoints, on, steps_per_frame: int):
     pos = pts[:, i0] * (1.0 - a) + pts[:, i0 + 1] * a  # [G, T, 3]
     return sim.Control(gripper_pos=jnp.swapaxes(pos, 0, 1),
                        gripper_on=jnp.broadcast_to(on, (k * steps_per_frame, g)))
+
+
+def pinch_points(points: jax.Array, contacts: jax.Array) -> jax.Array:
+    """Where grippers close to pinch the whole cloth stack at their contacts.
+
+    points: float [N, 3], the observed cloud; contacts: float [G, 3], points of it.
+    Returns float [G, 3]: each contact's xy at half the height of the observed stack
+    within `STACK_RADIUS` of it (the oracle's bottom-up grasp height), so a gripper of
+    `SimParams.grasp_radius` reaches the layers above and below, not one layer alone.
+    """
+    top = jax.vmap(lambda q: geometry.stack_height(points, q[:2], STACK_RADIUS))(contacts)
+    return contacts.at[:, 2].set(0.5 * jnp.maximum(top, contacts[:, 2]))
 
 
 def _plan(planner: Planner, points, text_embedding, key):
@@ -283,7 +307,11 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
             blend = (jnp.arange(1, k + 1, dtype=jnp.float32) / k)[None, :, None]
             way = path + blend * (d_end - disp)[:, None, :]
             active = valid & ~now_done
-            start = jnp.where((r == 0)[None, None] | ~st.gripper_on[:, None], p0, st.gripper_pos)
+            grip0 = pinch_points(pts, p0) if config.grasp_stack else p0
+            start = jnp.where((r == 0)[None, None] | ~st.gripper_on[:, None], grip0, st.gripper_pos)
+            if config.grasp_stack:
+                # The gripper keeps its offset from the held point: the point follows its plan.
+                way = way + (start - p0)[:, None, :]
             way = jnp.where(active[:, None, None], way, start[:, None, :])
             if arm_mode:
                 # The arms execute the waypoints; the grippers go where the fingertips are.

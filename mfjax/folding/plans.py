@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from mfjax import geometry
 from mfjax.folding.stages import check_stage, num_grippers
 
 NUM_GRIPPERS = 2
@@ -29,6 +30,7 @@ NUM_GRIPPERS = 2
 SIDE_FOLD_FRACTION = 0.28
 BOTTOM_BAND = 0.04   # m: the vertices this close to the lowest one form the bottom edge
 CORNER_INSET = 0.03  # m: bottom-up grasps this far in from the ends of the bottom edge
+STACK_RADIUS = 0.025  # m: a grasp's stack is the cloth within this horizontal distance
 
 
 @struct.dataclass
@@ -161,7 +163,7 @@ def _plan_bottom_up(positions, vertex_mask) -> FoldPlan:
         d2 = (x - cx) ** 2 + (y - y_lo) ** 2
         i = jnp.argmin(jnp.where(band, d2, big))
         p = positions[i]
-        top = _stack_height(positions, p[:2], 0.025)
+        top = geometry.stack_height(positions, p[:2], STACK_RADIUS)
         return jnp.stack([p[0], p[1], 0.5 * top])
 
     grasp = jnp.stack([corner(x_l), corner(x_r)])
@@ -177,12 +179,6 @@ def _plan_pants(side, kp) -> FoldPlan:
     grasp = jnp.stack([kp(f"{s}_cuff_outer"), kp(f"{s}_waist")])
     target = _reflect_across_line(grasp, a, b)
     return FoldPlan(grasp_points=grasp, targets=target, active=jnp.array([True, True]))
-
-
-def _stack_height(positions, xy, radius):
-    """Highest vertex z within `radius` of xy [2] (the table, 0, if none)."""
-    d2 = jnp.sum((positions[:, :2] - xy) ** 2, axis=-1)
-    return jnp.max(jnp.where(d2 < radius**2, positions[:, 2], 0.0))
 
 
 def arc_path(start, end, num_steps: int, move_steps: int, speed: float, lift_ratio: float, dt: float):
@@ -214,7 +210,7 @@ def stage_controls(plan: FoldPlan, positions, timing: FoldTiming, dt: float):
     """
     T, M = timing.num_steps, timing.move_steps
     # Place on top of what is at the target, a little above it.
-    place_z = jax.vmap(lambda p: _stack_height(positions, p[:2], 0.03))(plan.targets)
+    place_z = jax.vmap(lambda p: geometry.stack_height(positions, p[:2], 0.03))(plan.targets)
     targets = plan.targets.at[:, 2].set(place_z + timing.place_height)
     paths = jax.vmap(
         lambda a, b: arc_path(a, b, T, M, timing.speed, timing.lift_ratio, dt)
