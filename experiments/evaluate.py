@@ -66,6 +66,9 @@ def parse_args(argv=None):
     p.add_argument("--seed", type=int, default=1234)
     p.add_argument("--resolution", type=int, default=2000)
     p.add_argument("--no-ablations", action="store_true")
+    p.add_argument("--grasp-stack", action="store_true",
+                   help="grippers pinch the whole cloth stack at each contact "
+                        "(LoopConfig.grasp_stack; off by default)")
     p.add_argument("--arm", action="store_true", help="Table IV (arms vs floating) also in --quick")
     p.add_argument("--no-arm", action="store_true", help="skip Table IV")
     p.add_argument("--arm-only", action="store_true",
@@ -171,7 +174,8 @@ def stage_table(planner, garments, category, task_ids, oracle, encoder, args, ep
     from mfjax.control.closed_loop import LoopConfig
 
     stages = episode.stages_from_tasks(task_ids, encoder)
-    config = LoopConfig(**ABLATIONS["Ours (re-plan every 10 frames)"]).validate()
+    config = LoopConfig(**ABLATIONS["Ours (re-plan every 10 frames)"],
+                        grasp_stack=args.grasp_stack).validate()
     per_stage = {t: [] for t in task_ids}
     t0 = time.time()
     for s, chunk, n in batches(garments, args):
@@ -239,7 +243,7 @@ def main(argv=None) -> int:
 
     def run(garments, category, task_ids, cfg_kw, tag, oracle_finals=None, instruction=None):
         stages = episode.stages_from_tasks(task_ids, encoder or text_encoder)
-        config = LoopConfig(**cfg_kw).validate()
+        config = LoopConfig(**cfg_kw, grasp_stack=args.grasp_stack).validate()
         rows = []
         t_run = time.time()
         for s, chunk, n_real in batches(garments, args):
@@ -380,7 +384,8 @@ def main(argv=None) -> int:
 
     text = "# mfjax evaluation\n\n"
     text += (f"Garments per category: {n}; seed {args.seed}; "
-             f"{'quick (CPU) run' if args.quick else 'full run'}; {time.time() - t0:.0f} s.\n\n")
+             f"{'quick (CPU) run' if args.quick else 'full run'}; "
+             f"{'grippers pinch the stack; ' if args.grasp_stack else ''}{time.time() - t0:.0f} s.\n\n")
     text += "## Table I: categories\n\n" + md(table1, ["category", "set", "n", "rectangularity",
                                                      "area_ratio", "success", "iou_with_oracle"])
     text += "\n## Table II: seen vs unseen instruction phrasings\n\n" + md(
