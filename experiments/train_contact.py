@@ -103,6 +103,11 @@ def main(argv=None) -> int:
             synthetic_records(max(24, args.synthetic // 5), seed=args.seed + 1000,
                               num_points=num_points))
     if args.eval_only:
+        if args.init_from:
+            print(f"train_contact: --eval-only evaluates the model in --workdir ({workdir / 'contact'}); "
+                  f"--init-from is for training; it reads {workdir / 'contact'}.json and .safetensors",
+                  file=sys.stderr)
+            return 2
         params, mc = cc.load_contact(workdir / "contact")
     else:
         mc = model_config(args)

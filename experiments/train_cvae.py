@@ -125,6 +125,11 @@ def main(argv=None) -> int:
     encoder = cvae.default_text_encoder(args.embeddings)
     workdir = Path(args.workdir)
     if args.eval_only:
+        if args.init_from:
+            print(f"train_cvae: --eval-only evaluates the model in --workdir ({workdir / 'cvae'}); "
+                  f"--init-from is for training; it reads {workdir / 'cvae'}.json and .safetensors",
+                  file=sys.stderr)
+            return 2
         params, mc = model_ckpt.load_cvae(workdir / "cvae")
     else:
         mc = model_config(args)

@@ -37,3 +37,14 @@ def test_cli_defaults_are_the_config_defaults(cls):
     # both spellings of the time limit reach one option
     assert p.parse_args(["--time-limit-min", "2.5"]).max_minutes == 2.5
     assert p.parse_args(["--max-minutes", "1"]).max_minutes == 1.0
+
+
+@pytest.mark.parametrize("cli", ["train_cvae", "train_contact"])
+def test_eval_only_with_init_from_is_refused(cli, tmp_path, capsys):
+    # --eval-only scores the model in --workdir; a start checkpoint there would be ignored.
+    import importlib
+    main = importlib.import_module(f"experiments.{cli}").main
+    rc = main(["--data", str(tmp_path), "--workdir", str(tmp_path / "w"), "--eval-only",
+               "--init-from", "data/checkpoints/" + cli.split("_")[1]])
+    assert rc == 2
+    assert "--eval-only evaluates the model in --workdir" in capsys.readouterr().err
