@@ -22,6 +22,7 @@ import sys
 from pathlib import Path
 
 from mfjax.models.pointnet2 import SALevel
+from mfjax.training.cli import eval_only_conflict
 
 PRESETS = {
     # ~0.38M parameters (1.5 MB float32): the shipped model.
@@ -89,6 +90,10 @@ def main(argv=None) -> int:
     if not args.workdir:
         print("--workdir is required", file=sys.stderr)
         return 2
+    conflict = eval_only_conflict(args, "train_contact", "contact")
+    if conflict:
+        print(conflict, file=sys.stderr)
+        return 2
     from mfjax.control.contact import SelectionConfig
     from mfjax.models import contact_cvae as cc
     from mfjax.training import contact as tr
@@ -103,11 +108,6 @@ def main(argv=None) -> int:
             synthetic_records(max(24, args.synthetic // 5), seed=args.seed + 1000,
                               num_points=num_points))
     if args.eval_only:
-        if args.init_from:
-            print(f"train_contact: --eval-only evaluates the model in --workdir ({workdir / 'contact'}); "
-                  f"--init-from is for training; it reads {workdir / 'contact'}.json and .safetensors",
-                  file=sys.stderr)
-            return 2
         params, mc = cc.load_contact(workdir / "contact")
     else:
         mc = model_config(args)

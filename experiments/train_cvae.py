@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from mfjax.models.pointnet2 import SALevel
+from mfjax.training.cli import eval_only_conflict
 from mfjax.models.trajectory_cvae import CVAEConfig
 
 PRESETS = {
@@ -120,16 +121,15 @@ def main(argv=None) -> int:
     if not args.data or not args.workdir:
         print("--data and --workdir are required", file=sys.stderr)
         return 2
+    conflict = eval_only_conflict(args, "train_cvae", "cvae")
+    if conflict:
+        print(conflict, file=sys.stderr)
+        return 2
     from mfjax.models import checkpoint as model_ckpt
     from mfjax.training import cvae
     encoder = cvae.default_text_encoder(args.embeddings)
     workdir = Path(args.workdir)
     if args.eval_only:
-        if args.init_from:
-            print(f"train_cvae: --eval-only evaluates the model in --workdir ({workdir / 'cvae'}); "
-                  f"--init-from is for training; it reads {workdir / 'cvae'}.json and .safetensors",
-                  file=sys.stderr)
-            return 2
         params, mc = model_ckpt.load_cvae(workdir / "cvae")
     else:
         mc = model_config(args)

@@ -39,9 +39,9 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from mfjax import geometry, sim
+from mfjax import sim
 from mfjax.control import contact as contact_sel
-from mfjax.folding.plans import STACK_RADIUS
+from mfjax.folding.plans import pinch_point
 from mfjax.models import trajectory_cvae
 
 MODES = ("full", "next_step", "no_contact", "open_loop")
@@ -164,11 +164,11 @@ def pinch_points(points: jax.Array, contacts: jax.Array) -> jax.Array:
 
     points: float [N, 3], the observed cloud; contacts: float [G, 3], points of it.
     Returns float [G, 3]: each contact's xy at half the height of the observed stack
-    within `STACK_RADIUS` of it (the oracle's bottom-up grasp height), so a gripper of
-    `SimParams.grasp_radius` reaches the layers above and below, not one layer alone.
+    within `STACK_RADIUS` of it (`folding.plans.pinch_point`, the oracle's bottom-up grasp
+    rule), so a gripper of `SimParams.grasp_radius` reaches the layers above and below,
+    not one layer alone.
     """
-    top = jax.vmap(lambda q: geometry.stack_height(points, q[:2], STACK_RADIUS))(contacts)
-    return contacts.at[:, 2].set(0.5 * jnp.maximum(top, contacts[:, 2]))
+    return jax.vmap(lambda q: pinch_point(points, q))(contacts)
 
 
 def _plan(planner: Planner, points, text_embedding, key):

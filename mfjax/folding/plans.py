@@ -162,13 +162,18 @@ def _plan_bottom_up(positions, vertex_mask) -> FoldPlan:
     def corner(cx):
         d2 = (x - cx) ** 2 + (y - y_lo) ** 2
         i = jnp.argmin(jnp.where(band, d2, big))
-        p = positions[i]
-        top = geometry.stack_height(positions, p[:2], STACK_RADIUS)
-        return jnp.stack([p[0], p[1], 0.5 * top])
+        return pinch_point(positions, positions[i])
 
     grasp = jnp.stack([corner(x_l), corner(x_r)])
     target = grasp.at[:, 1].set(2.0 * fold_y - grasp[:, 1])
     return FoldPlan(grasp_points=grasp, targets=target, active=jnp.array([True, True]))
+
+
+def pinch_point(positions, p):
+    """p [3], a point of `positions` [N, 3], lowered or raised to half the height of the
+    cloth stack within `STACK_RADIUS` of its xy: a gripper closing there holds every
+    layer of the stack, not the top or bottom one alone."""
+    return p.at[2].set(0.5 * geometry.stack_height(positions, p[:2], STACK_RADIUS))
 
 
 def _plan_pants(side, kp) -> FoldPlan:

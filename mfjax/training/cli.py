@@ -19,6 +19,16 @@ def data_roots_arg(text: str) -> str | list[str]:
     return roots[0] if len(roots) == 1 else roots
 
 
+def eval_only_conflict(args: argparse.Namespace, prog: str, stem: str) -> str | None:
+    """The refusal message when `--eval-only` comes with `--init-from` (eval-only scores the
+    model saved in --workdir under `stem`; the start checkpoint would be ignored), else None."""
+    if not (args.eval_only and getattr(args, "init_from", None)):
+        return None
+    model = f"{args.workdir}/{stem}"
+    return (f"{prog}: --eval-only evaluates the model in --workdir ({model}); --init-from is "
+            f"for training; it reads {model}.json and .safetensors")
+
+
 def add_run_args(p: argparse.ArgumentParser, config_cls: type, presets: Iterable[str],
                  model_help: str) -> None:
     """Adds data/run/optimiser/bookkeeping/evaluation options to `p`.
