@@ -69,6 +69,10 @@ def parse_args(argv=None):
     p.add_argument("--grasp-stack", action="store_true",
                    help="grippers pinch the whole cloth stack at each contact "
                         "(LoopConfig.grasp_stack; off by default)")
+    p.add_argument("--contact-primary-motion", type=float, default=None,
+                   help="at least one contact among the points the plan moves at least this "
+                        "fraction of the most (LoopConfig.contact_primary_motion; 0: off; "
+                        "default: LoopConfig's)")
     p.add_argument("--arm", action="store_true", help="Table IV (arms vs floating) also in --quick")
     p.add_argument("--no-arm", action="store_true", help="skip Table IV")
     p.add_argument("--arm-only", action="store_true",
@@ -82,6 +86,14 @@ def parse_args(argv=None):
                    "the MiniLM weights); Table II then needs the real encoder and is skipped "
                    "when it is missing")
     return p.parse_args(argv)
+
+
+def loop_switches(args) -> dict:
+    """LoopConfig fields set from the command line (the rest stay LoopConfig's defaults)."""
+    out = {"grasp_stack": args.grasp_stack}
+    if args.contact_primary_motion is not None:
+        out["contact_primary_motion"] = args.contact_primary_motion
+    return out
 
 
 def held_out_garments(args, category: str, n: int):
@@ -175,7 +187,7 @@ def stage_table(planner, garments, category, task_ids, oracle, encoder, args, ep
 
     stages = episode.stages_from_tasks(task_ids, encoder)
     config = LoopConfig(**ABLATIONS["Ours (re-plan every 10 frames)"],
-                        grasp_stack=args.grasp_stack).validate()
+                        **loop_switches(args)).validate()
     per_stage = {t: [] for t in task_ids}
     t0 = time.time()
     for s, chunk, n in batches(garments, args):
@@ -243,7 +255,7 @@ def main(argv=None) -> int:
 
     def run(garments, category, task_ids, cfg_kw, tag, oracle_finals=None, instruction=None):
         stages = episode.stages_from_tasks(task_ids, encoder or text_encoder)
-        config = LoopConfig(**cfg_kw, grasp_stack=args.grasp_stack).validate()
+        config = LoopConfig(**cfg_kw, **loop_switches(args)).validate()
         rows = []
         t_run = time.time()
         for s, chunk, n_real in batches(garments, args):
@@ -385,7 +397,7 @@ def main(argv=None) -> int:
     text = "# mfjax evaluation\n\n"
     text += (f"Garments per category: {n}; seed {args.seed}; "
              f"{'quick (CPU) run' if args.quick else 'full run'}; "
-             f"{'grippers pinch the stack; ' if args.grasp_stack else ''}{time.time() - t0:.0f} s.\n\n")
+             f"loop switches {loop_switches(args)}; {time.time() - t0:.0f} s.\n\n")
     text += "## Table I: categories\n\n" + md(table1, ["category", "set", "n", "rectangularity",
                                                      "area_ratio", "success", "iou_with_oracle"])
     text += "\n## Table II: seen vs unseen instruction phrasings\n\n" + md(

@@ -86,9 +86,14 @@ def test_batch_equals_single(planner, garments, stages, batch_run):
     np.testing.assert_allclose(pad["final"][0, :v], alone["final"][0, :v], atol=2e-4)
 
 
-@pytest.mark.parametrize("mode", ["no_contact", "open_loop", "next_step", "grasp_stack"])
+@pytest.mark.parametrize("mode", ["no_contact", "open_loop", "next_step", "grasp_stack",
+                                  "primary_motion"])
 def test_ablation_modes_run(planner, garments, stages, mode):
-    switch = {"grasp_stack": True} if mode == "grasp_stack" else {"mode": mode}
+    switch = {"mode": mode}
+    if mode == "grasp_stack":
+        switch = {"grasp_stack": True}
+    if mode == "primary_motion":  # the other side of the switch from the default
+        switch = {"contact_primary_motion": 0.0 if LoopConfig().contact_primary_motion else 0.5}
     cfg = LoopConfig(replan_frames=3, max_replans=2, settle_frames=1, steps_per_frame=2,
                      num_samples=8, **switch)
     out = episode.run_closed_loop(planner, garments[:1], stages, seed=0, config=cfg)
@@ -100,6 +105,8 @@ def test_bad_config_is_rejected():
         LoopConfig(mode="teleport").validate()
     with pytest.raises(ValueError, match="replan_frames"):
         LoopConfig(replan_frames=0).validate()
+    with pytest.raises(ValueError, match="contact_primary_motion"):
+        LoopConfig(contact_primary_motion=1.0).validate()
 
 
 # --------------------------------------------- start positions, per-stage execution

@@ -273,3 +273,48 @@ def test_benchmark_ensemble_reports(setup):
     assert r["what"] == "ensemble" and r["num_samples"] == 8 and r["num_points"] == N
     assert 0 < r["ms_min"] <= r["ms"] and 0 < r["network_ms"] and r["cpu_ms"] > 0
     json.dumps(r)
+
+
+def test_select_contacts_motion_gate(setup):
+    """With `min_motion_fraction` the contacts are points the target moves at least that
+    fraction of the most; the gate equals passing the same mask as the region."""
+    cfg, params, rec = setup
+    traj = rec["trajectory"]
+    p, t = jnp.asarray(traj[0]), jnp.asarray(traj[10])
+    mag = np.linalg.norm(np.asarray(t - p), axis=1)
+    f = jax.jit(ct.select_contacts,
+                static_argnames=("config", "num_grippers", "num_samples", "selection"))
+    everywhere = jnp.ones(N, bool)
+    gated = f(params, cfg, p, t, jax.random.key(3), num_grippers=2, region_mask=everywhere,
+              num_samples=32, selection=ct.SelectionConfig(nms_min_neighbors=2,
+                                                           min_motion_fraction=0.5))
+    moving = jnp.asarray(mag >= 0.5 * mag.max())
+    masked = f(params, cfg, p, t, jax.random.key(3), num_grippers=2, region_mask=moving,
+               num_samples=32, selection=ct.SelectionConfig(nms_min_neighbors=2))
+    np.testing.assert_array_equal(np.asarray(gated.vertex_index), np.asarray(masked.vertex_index))
+    v = np.asarray(gated.valid)
+    assert v[0]
+    assert (mag[np.asarray(gated.vertex_index)[v]] >= 0.5 * mag.max()).all()
+
+
+def test_select_contacts_primary_motion_equals_full_ensemble(setup):
+    """The two-pass selection of `select_contacts` (directions decoded at the peaks only)
+    equals `select_moving` over `select_from_predictions` on the full ensemble maps."""
+    cfg, params, rec = setup
+    traj = rec["trajectory"]
+    p, t = jnp.asarray(traj[0]), jnp.asarray(traj[10])
+    sel = ct.SelectionConfig(nms_min_neighbors=2, primary_min_motion=0.6)
+    region = jnp.ones(N, bool)
+    key = jax.random.key(4)
+
+    def full(p, t):
+        heat, d = cc.ensemble(params, cfg, cc.prepare_inputs(p, t, cfg), jax.random.split(key, 48))
+        motion = ct.motion_fraction(p, t, region)
+        pick = lambda m, ng: ct.select_from_predictions(p, heat, d, m, ng, sel)  # noqa: E731
+        return ct.select_moving(pick, p, motion, region, 2, sel)
+
+    fast = jax.jit(lambda p, t: ct.select_contacts(params, cfg, p, t, key, 2, region, 48, sel))
+    a, b = fast(p, t), jax.jit(full)(p, t)
+    np.testing.assert_array_equal(np.asarray(a.vertex_index), np.asarray(b.vertex_index))
+    np.testing.assert_array_equal(np.asarray(a.valid), np.asarray(b.valid))
+    np.testing.assert_allclose(np.asarray(a.direction), np.asarray(b.direction), atol=2e-5)

@@ -330,6 +330,79 @@ def test_without_model_ablation():
     assert not np.asarray(none.valid).any()
 
 
+def test_motion_fraction_matches_numpy():
+    rng = np.random.default_rng(9)
+    n = 300
+    pts = random_cloud(rng, n)
+    tgt = pts + rng.normal(0, 0.05, (n, 3)).astype(np.float32)
+    region = rng.random(n) < 0.7
+    mag = np.linalg.norm(tgt - pts, axis=1)
+    got = np.asarray(ct.motion_fraction(jnp.asarray(pts), jnp.asarray(tgt), jnp.asarray(region)))
+    np.testing.assert_allclose(got, mag / mag[region].max(), rtol=1e-5)
+    # A still region: every point counts as moving (nothing to prefer).
+    still = np.asarray(ct.motion_fraction(jnp.asarray(pts), jnp.asarray(pts), jnp.asarray(region)))
+    np.testing.assert_array_equal(still, np.ones(n))
+    for name in ("min_motion_fraction", "primary_min_motion"):
+        with pytest.raises(ValueError, match=name):
+            ct.SelectionConfig(**{name: 1.0})
+
+
+def _two_pass_case(seed, shoulder_moves):
+    """A cloud whose strongest heat (two 'shoulder' blobs) lies where the target barely
+    moves (unless shoulder_moves), with weaker blobs at a moving 'cuff' and 'hem'."""
+    rng = np.random.default_rng(seed)
+    n, s = 600, 24
+    pts = random_cloud(rng, n)
+    pn, _, _ = np_normalize(pts)
+    centres = {"shoulder": [-0.5, 0.6, 0.0], "neck": [0.1, 0.6, 0.0],
+               "cuff": [-0.7, -0.2, 0.0], "hem": [-0.3, -0.7, 0.0]}
+    amp = {"shoulder": 1.0, "neck": 1.0, "cuff": 0.7, "hem": 0.6}
+    d2 = {k: ((pn - np.array(c)) ** 2).sum(1) for k, c in centres.items()}
+    heat = np.stack([np.max([amp[k] * np.exp(-d2[k] / (2 * 0.15 ** 2)) for k in centres], 0)
+                     + 0.02 * rng.random(n) for _ in range(s)]).astype(np.float32)
+    direction = np.tile(np.array([0.0, 1.0, 0.0], np.float32), (s, n, 1))
+    moving = ["cuff", "hem"] + (["shoulder"] if shoulder_moves else [])
+    tgt = pts.copy()
+    for k, w in zip(moving, (1.0, 0.3, 0.8)):
+        tgt[d2[k] < 0.3 ** 2, 0] += 0.2 * w
+    return pts, tgt, heat, direction
+
+
+@pytest.mark.parametrize("shoulder_moves", [False, True])
+def test_select_moving_two_passes(jit_select, shoulder_moves):
+    pts, tgt, heat, direction = _two_pass_case(11, shoulder_moves)
+    n = len(pts)
+    region = np.ones(n, bool)
+    cfg = ct.SelectionConfig(nms_min_neighbors=3, primary_min_motion=0.5)
+    motion = np.asarray(ct.motion_fraction(jnp.asarray(pts), jnp.asarray(tgt), jnp.asarray(region)))
+
+    def select_in(mask, ng):
+        return jit_select(pts, heat, direction, mask, ng, cfg)
+
+    got = jax.jit(lambda m: ct.select_moving(select_in, jnp.asarray(pts), jnp.asarray(motion),
+                                             m, 2, cfg))(jnp.asarray(region))
+    plain = select_in(region, 2)
+    pi = np.asarray(plain.vertex_index)
+    if (motion[pi[np.asarray(plain.valid)]] >= 0.5).any():
+        want_idx = pi
+        assert shoulder_moves
+    else:
+        assert not shoulder_moves
+        # By hand: the first contact among the moving points, the second anywhere farther
+        # than min_separation from its group, slots left to right.
+        first = select_in(region & (motion >= 0.5), 1)
+        pn, c, sc = np_normalize(pts)
+        mean_n = (np.asarray(first.group_mean[0]) - c) / sc
+        far = ((pn - mean_n) ** 2).sum(1) > cfg.min_separation ** 2
+        second = select_in(region & far, 1)
+        ids = [int(first.vertex_index[0]), int(second.vertex_index[0])]
+        want_idx = np.array(sorted(ids, key=lambda i: pts[i, 0]))
+        assert motion[ids[0]] >= 0.5 and motion[ids[1]] < 0.5  # the cuff, then a shoulder
+    np.testing.assert_array_equal(np.asarray(got.vertex_index), want_idx)
+    assert np.asarray(got.valid).all()
+    assert (motion[np.asarray(got.vertex_index)] >= 0.5).any()
+
+
 def test_select_validates_inputs():
     with pytest.raises(ValueError, match="num_grippers"):
         ct.select_from_predictions(jnp.zeros((10, 3)), jnp.zeros((2, 10)),

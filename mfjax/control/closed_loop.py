@@ -73,6 +73,10 @@ class LoopConfig:
       grasps do; off (the default): at the observed point itself. Session 9 measured it
       on the shipped models (16 garments per cell): pants held-out 0.62 -> 0.75, but the
       mean over the 8 cells of 4 categories x held-out / zero-shot fell 0.88 -> 0.85.
+    contact_primary_motion: at least one contact of a stage's grasp among the points its
+      plan moves at least this fraction of the most (`SelectionConfig.primary_min_motion`;
+      0 turns it off). Session 10 found the shipped contact model grasping a long
+      sleeve's shoulder (on the fold line, so nothing folded) instead of its cuff.
     record_plans: keep each stage's first plan (the CVAE's trajectory from the stage's
       first observation) in `LoopTrace.plans` (off by default: the trace stays small and
       the default loop compiles as before).
@@ -91,6 +95,7 @@ class LoopConfig:
     camera_tile: int = struct.field(pytree_node=False, default=16)
     record_plans: bool = struct.field(pytree_node=False, default=False)
     grasp_stack: bool = struct.field(pytree_node=False, default=False)
+    contact_primary_motion: float = struct.field(pytree_node=False, default=0.0)
 
     def validate(self) -> "LoopConfig":
         if self.mode not in MODES:
@@ -103,6 +108,8 @@ class LoopConfig:
             raise ValueError("LoopConfig.arm_splits and camera_tile must be >= 1")
         if not 1 <= self.replan_frames <= 20:
             raise ValueError(f"replan_frames must be in 1..20, got {self.replan_frames}")
+        if not 0.0 <= self.contact_primary_motion < 1.0:
+            raise ValueError(f"contact_primary_motion must be in [0, 1), got {self.contact_primary_motion}")
         if self.max_replans < 1 or self.settle_frames < 0 or self.steps_per_frame < 1:
             raise ValueError("max_replans >= 1, settle_frames >= 0, steps_per_frame >= 1")
         return self
@@ -269,7 +276,8 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
                 if config.mode == "no_contact":
                     return contact_sel.select_without_model(pts, goal, k_cont, num_grippers,
                                                             region, config.num_samples)
-                selection = contact_sel.SelectionConfig.for_points(pts.shape[0])
+                selection = contact_sel.SelectionConfig.for_points(
+                    pts.shape[0], primary_min_motion=config.contact_primary_motion)
                 return contact_sel.select_contacts(planner.contact_params, planner.contact_config,
                                                    pts, goal, k_cont, num_grippers, region,
                                                    config.num_samples, selection)

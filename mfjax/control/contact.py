@@ -22,6 +22,10 @@ shapes so that the whole selection is one jit-compiled function:
    output contact is the member nearest the group mean, with that member's direction;
    the group size is the confidence.
 
+With `SelectionConfig.primary_min_motion` (`select_moving`), a selection none of whose
+contacts the plan moves at least that fraction of its most-moving point is redone in two
+passes: the first contact among those points, the second elsewhere.
+
 Region masks (`lower_half_mask`, `keep_grasp_mask`) restrict where contacts may be
 chosen, and `select_without_model` is the paper's "w/o MF" ablation: random points
 among those that move most in P' - P, grouped the same way.
@@ -73,12 +77,24 @@ class SelectionConfig:
     # group_position_threshold (0.5, about 17 cm on a T-shirt), e.g. the two corners of
     # a bottom edge: one contact then sits between them and the other is lost.
     one_vote_per_sample: bool = True
+    # Contacts only among points whose planned motion |P' - P| is at least this fraction
+    # of the largest in the region (0: off). A gripper moves its point along the plan, so
+    # a grasp on cloth the plan barely moves (a shoulder on the fold line of a side fold)
+    # folds little however confident the heatmap is.
+    min_motion_fraction: float = 0.0
+    # At least one contact must be a point the plan moves at least this fraction of the
+    # most (0: off; `select_contacts` then re-selects, see there): a stage's main grasp is
+    # where the plan moves the cloth (the cuff of a sleeve fold, not the shoulder on its
+    # fold line), while the other may move less (a sleeve fold's hem corner moves a fifth
+    # to a third of what the cuff does, so one gate for both would drop it).
+    primary_min_motion: float = 0.0
 
     @classmethod
-    def for_points(cls, num_points: int) -> "SelectionConfig":
+    def for_points(cls, num_points: int, **overrides) -> "SelectionConfig":
         """The default selection for clouds of `num_points` points: MetaFold's NMS support
-        of 10 top points is for 2048-point clouds, so it scales with the cloud."""
-        return cls(nms_min_neighbors=max(1, round(10 * num_points / 2048)))
+        of 10 top points is for 2048-point clouds, so it scales with the cloud.
+        `overrides`: other fields."""
+        return cls(**{"nms_min_neighbors": max(1, round(10 * num_points / 2048)), **overrides})
 
     def __post_init__(self):
         if not 0.0 < self.top_fraction <= 1.0:
@@ -90,6 +106,10 @@ class SelectionConfig:
                      "keep_radius"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"SelectionConfig.{name} must be > 0, got {getattr(self, name)}")
+        for name in ("min_motion_fraction", "primary_min_motion"):
+            if not 0.0 <= getattr(self, name) < 1.0:
+                raise ValueError(f"SelectionConfig.{name} must be in [0, 1), got "
+                                 f"{getattr(self, name)}")
         if self.nms_min_neighbors < 0 or self.min_separation < 0:
             raise ValueError("SelectionConfig.nms_min_neighbors and min_separation must be >= 0")
 
@@ -368,8 +388,13 @@ def _group_and_pick(points, pts_n, centre, scale, point_index, dirs, ok, num_gri
         valid=valid,
         group_mean=jnp.where(valid[:, None], pick["mean"] * scale + centre, 0.0),
     )
-    # Two contacts go to the grippers left to right (smaller x first), so that slot g
-    # keeps meaning the same hand from one re-plan to the next.
+    return _left_to_right(contacts)
+
+
+def _left_to_right(contacts: Contacts) -> Contacts:
+    """Two contacts go to the grippers left to right (smaller x first), so that slot g
+    keeps meaning the same hand from one re-plan to the next."""
+    valid, position = contacts.valid, contacts.position
     swap = valid[0] & valid[1] & (position[1, 0] < position[0, 0])
     return jax.tree_util.tree_map(lambda a: jnp.where(swap, a[::-1], a), contacts)
 
@@ -414,13 +439,55 @@ def select_contacts(params: Any, config: ContactConfig, points: jax.Array,
     """
     _check_grippers(num_grippers)
     _check_shapes("select_contacts", points, target_points, region_mask)
+    motion = motion_fraction(points, target_points, region_mask)
+    if selection.min_motion_fraction > 0.0:
+        region_mask = region_mask & (motion >= selection.min_motion_fraction)
     inputs = contact_cvae.prepare_inputs(points, target_points, config)
     keys = jax.random.split(key, num_samples)
     heat, af, bz = contact_cvae.ensemble_heat(params, config, inputs, keys)
-    pts_n, centre, scale, idx, ok = _peaks(points, heat, region_mask, num_grippers, selection)
-    dirs = contact_cvae.directions_at(params, config, af, bz, idx)  # [S, G, 3]
-    return _group_and_pick(points, pts_n, centre, scale, idx.reshape(-1),
-                           dirs.reshape(-1, 3), ok.reshape(-1), num_grippers, selection)
+
+    def select_in(mask, ng):
+        pts_n, centre, scale, idx, ok = _peaks(points, heat, mask, ng, selection)
+        dirs = contact_cvae.directions_at(params, config, af, bz, idx)  # [S, G, 3]
+        return _group_and_pick(points, pts_n, centre, scale, idx.reshape(-1),
+                               dirs.reshape(-1, 3), ok.reshape(-1), ng, selection)
+
+    if selection.primary_min_motion <= 0.0:
+        return select_in(region_mask, num_grippers)
+    return select_moving(select_in, points, motion, region_mask, num_grippers, selection)
+
+
+def select_moving(select_in, points: jax.Array, motion: jax.Array, region_mask: jax.Array,
+                  num_grippers: int, selection: SelectionConfig) -> Contacts:
+    """The selection with `selection.primary_min_motion` (> 0): at least one contact
+    among the points the plan moves most.
+
+    When a contact of the one-pass selection `select_in(region_mask, num_grippers)` moves
+    at least `primary_min_motion` (as a fraction of the most, `motion`), that selection.
+    Otherwise two passes over the same predictions: the first contact among those
+    points, and for two grippers the second among the region's points farther than
+    `min_separation` (normalised) from the first's group; without a first contact there
+    (no peak survives), the one-pass selection again.
+
+    Args:
+      select_in: (bool [N] mask, static gripper count) -> Contacts, the selection of one
+        set of predictions restricted to a mask.
+      points: float [N, 3], world units; motion: float [N] (`motion_fraction`).
+      region_mask: bool [N]; num_grippers: static 1 or 2; selection: `SelectionConfig`.
+    """
+    plain = select_in(region_mask, num_grippers)
+    plain_moves = jnp.any(plain.valid & (motion[jnp.maximum(plain.vertex_index, 0)]
+                                         >= selection.primary_min_motion))
+    first = select_in(region_mask & (motion >= selection.primary_min_motion), 1)
+    if num_grippers == 2:
+        pts_n, centre, scale = geometry.normalize_cloud(points)
+        mean_n = (first.group_mean[0] - centre) / scale
+        far = jnp.sum((pts_n - mean_n) ** 2, axis=-1) > selection.min_separation ** 2
+        second = select_in(region_mask & far, 1)
+        both = jax.tree_util.tree_map(lambda a, b: jnp.stack([a[0], b[0]]), first, second)
+        first = _left_to_right(both.replace(valid=both.valid & first.valid[0]))
+    use_first = first.valid[0] & ~plain_moves
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(use_first, a, b), first, plain)
 
 
 def select_without_model(points: jax.Array, target_points: jax.Array, key: jax.Array,
@@ -459,6 +526,15 @@ def select_without_model(points: jax.Array, target_points: jax.Array, key: jax.A
     point_index = top_idx[picks].reshape(-1)
     return _group_and_pick(points, pts_n, centre, scale, point_index,
                            motion[point_index], ok, num_grippers, config)
+
+
+def motion_fraction(points: jax.Array, target_points: jax.Array,
+                    region_mask: jax.Array) -> jax.Array:
+    """float [N]: each point's motion |target - points| over the largest motion in the
+    region (1 everywhere when the region does not move)."""
+    mag = jnp.linalg.norm(target_points - points, axis=-1)
+    top = jnp.max(jnp.where(region_mask, mag, 0.0))
+    return jnp.where(top > 0.0, mag / jnp.where(top > 0.0, top, 1.0), 1.0)
 
 
 def lower_half_mask(points: jax.Array, axis: int = 1) -> jax.Array:
