@@ -59,6 +59,9 @@ def parse_args(argv=None):
                                        "(fine-tuning); ignored when the run resumes")
     p.add_argument("--nms-min-neighbors", type=int,
                    help="default: 10 (MetaFold) scaled by num_points / 2048")
+    p.add_argument("--primary-min-motion", type=float,
+                   help="evaluation's SelectionConfig.primary_min_motion (default: the closed "
+                        "loop's, LoopConfig.contact_primary_motion)")
     return p.parse_args(argv)
 
 
@@ -127,8 +130,13 @@ def main(argv=None) -> int:
     if test_recs is None:
         test_recs = tr._load_records(args.data, args.eval_split)
     num_points = test_recs["traj"].shape[2]
-    sel = (SelectionConfig.for_points(num_points) if args.nms_min_neighbors is None
-           else SelectionConfig(nms_min_neighbors=args.nms_min_neighbors))
+    from mfjax.control.closed_loop import LoopConfig
+    primary = (LoopConfig().contact_primary_motion if args.primary_min_motion is None
+               else args.primary_min_motion)
+    sel = (SelectionConfig.for_points(num_points, primary_min_motion=primary)
+           if args.nms_min_neighbors is None
+           else SelectionConfig(nms_min_neighbors=args.nms_min_neighbors,
+                                primary_min_motion=primary))
     res = {}
     for name, abl in (("model", False), ("without_mf", True)):
         res[name] = tr.evaluate(params, mc, records=test_recs, split=args.eval_split,

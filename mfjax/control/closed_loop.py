@@ -76,7 +76,9 @@ class LoopConfig:
     contact_primary_motion: at least one contact of a stage's grasp among the points its
       plan moves at least this fraction of the most (`SelectionConfig.primary_min_motion`;
       0 turns it off). Session 10 found the shipped contact model grasping a long
-      sleeve's shoulder (on the fold line, so nothing folded) instead of its cuff.
+      sleeve's shoulder (on the fold line, so nothing folded) instead of its cuff; with
+      0.5, long-sleeve success went 0.75 -> 0.81 held-out and 0.88 -> 0.94 zero-shot,
+      the other six cells unchanged (16 garments per cell, CPU).
     record_plans: keep each stage's first plan (the CVAE's trajectory from the stage's
       first observation) in `LoopTrace.plans` (off by default: the trace stays small and
       the default loop compiles as before).
@@ -95,7 +97,7 @@ class LoopConfig:
     camera_tile: int = struct.field(pytree_node=False, default=16)
     record_plans: bool = struct.field(pytree_node=False, default=False)
     grasp_stack: bool = struct.field(pytree_node=False, default=False)
-    contact_primary_motion: float = struct.field(pytree_node=False, default=0.0)
+    contact_primary_motion: float = struct.field(pytree_node=False, default=0.5)
 
     def validate(self) -> "LoopConfig":
         if self.mode not in MODES:

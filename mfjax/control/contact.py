@@ -567,8 +567,13 @@ def _check_grippers(num_grippers: int) -> None:
 
 def benchmark_ensemble(num_samples: int = 160, num_points: int = 2048, repeats: int = 20,
                        params: Any = None, config: ContactConfig | None = None,
-                       num_grippers: int = 2, seed: int = 0) -> dict[str, Any]:
+                       num_grippers: int = 2, seed: int = 0,
+                       selection: SelectionConfig | None = None) -> dict[str, Any]:
     """Latency of `select_contacts` (ensemble + selection) on a synthetic cloud.
+
+    `selection`: default `SelectionConfig.for_points(num_points)` (one pass); pass the
+    closed loop's (with `primary_min_motion`, whose two extra passes always run) to time
+    what the loop runs.
 
     Compiles once (timed apart), then reports the median and minimum of `repeats`
     blocked calls, the median process CPU time of a call ("cpu_ms", all threads; steadier
@@ -594,9 +599,10 @@ def benchmark_ensemble(num_samples: int = 160, num_points: int = 2048, repeats: 
     tgt[lower, 2] += 0.1
     mask = np.ones(num_points, bool)
     key = jax.random.key(seed)
+    selection = SelectionConfig.for_points(num_points) if selection is None else selection
 
     def whole(params, p, t, m, k):
-        return select_contacts(params, config, p, t, k, num_grippers, m, num_samples)
+        return select_contacts(params, config, p, t, k, num_grippers, m, num_samples, selection)
 
     def network(params, inputs, keys):
         return contact_cvae.ensemble_heat(params, config, inputs, keys)[0]
@@ -624,4 +630,5 @@ def benchmark_ensemble(num_samples: int = 160, num_points: int = 2048, repeats: 
             "network_ms": net_ms,
             "network_ms_min": net_min, "compile_s": c_s, "num_samples": num_samples,
             "num_points": num_points, "num_params": contact_cvae.num_params(params),
+            "primary_min_motion": selection.primary_min_motion,
             "device": dev.device_kind, "platform": dev.platform, "repeats": repeats}
