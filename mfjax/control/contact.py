@@ -83,7 +83,7 @@ class SelectionConfig:
     # folds little however confident the heatmap is.
     min_motion_fraction: float = 0.0
     # At least one contact must be a point the plan moves at least this fraction of the
-    # most (0: off; `select_contacts` then re-selects, see there): a stage's main grasp is
+    # most (0: off; otherwise `select_moving` re-selects when none is): a stage's main grasp is
     # where the plan moves the cloth (the cuff of a sleeve fold, not the shoulder on its
     # fold line), while the other may move less (a sleeve fold's hem corner moves a fifth
     # to a third of what the cuff does, so one gate for both would drop it).
