@@ -140,10 +140,9 @@ def bench_fps(args) -> Iterator[dict]:
 def bench_ensemble(args) -> Iterator[dict]:
     """The contact model's 160-sample ensemble + selection on 2048 points (issue 7)."""
     from mfjax.control.closed_loop import LoopConfig
-    from mfjax.control.contact import SelectionConfig, benchmark_ensemble
+    from mfjax.control.contact import benchmark_ensemble
     # The closed loop's selection (its two-pass motion gate included).
-    sel = SelectionConfig.for_points(2048, primary_min_motion=LoopConfig().contact_primary_motion)
-    rec = benchmark_ensemble(repeats=args.repeats, selection=sel)
+    rec = benchmark_ensemble(repeats=args.repeats, selection=LoopConfig().selection(2048))
     rec.pop("device", None)  # emit() adds the device line of this script
     yield rec
 

@@ -97,7 +97,6 @@ def main(argv=None) -> int:
     if conflict:
         print(conflict, file=sys.stderr)
         return 2
-    from mfjax.control.contact import SelectionConfig
     from mfjax.models import contact_cvae as cc
     from mfjax.training import contact as tr
     workdir = Path(args.workdir)
@@ -131,12 +130,10 @@ def main(argv=None) -> int:
         test_recs = tr._load_records(args.data, args.eval_split)
     num_points = test_recs["traj"].shape[2]
     from mfjax.control.closed_loop import LoopConfig
-    primary = (LoopConfig().contact_primary_motion if args.primary_min_motion is None
-               else args.primary_min_motion)
-    sel = (SelectionConfig.for_points(num_points, primary_min_motion=primary)
-           if args.nms_min_neighbors is None
-           else SelectionConfig(nms_min_neighbors=args.nms_min_neighbors,
-                                primary_min_motion=primary))
+    loop = LoopConfig() if args.primary_min_motion is None else LoopConfig(
+        contact_primary_motion=args.primary_min_motion)
+    over = {} if args.nms_min_neighbors is None else {"nms_min_neighbors": args.nms_min_neighbors}
+    sel = loop.validate().selection(num_points, **over)
     res = {}
     for name, abl in (("model", False), ("without_mf", True)):
         res[name] = tr.evaluate(params, mc, records=test_recs, split=args.eval_split,

@@ -120,6 +120,13 @@ class LoopConfig:
     def frames_per_stage(self) -> int:
         return self.max_replans * self.replan_frames + self.settle_frames
 
+    def selection(self, num_points: int, **overrides) -> contact_sel.SelectionConfig:
+        """The contact selection the loop runs on clouds of `num_points` points
+        (`SelectionConfig.for_points` with this config's motion gate; `overrides`: other
+        fields)."""
+        return contact_sel.SelectionConfig.for_points(
+            num_points, primary_min_motion=self.contact_primary_motion, **overrides)
+
 
 @struct.dataclass
 class Planner:
@@ -278,8 +285,7 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
                 if config.mode == "no_contact":
                     return contact_sel.select_without_model(pts, goal, k_cont, num_grippers,
                                                             region, config.num_samples)
-                selection = contact_sel.SelectionConfig.for_points(
-                    pts.shape[0], primary_min_motion=config.contact_primary_motion)
+                selection = config.selection(pts.shape[0])
                 return contact_sel.select_contacts(planner.contact_params, planner.contact_config,
                                                    pts, goal, k_cont, num_grippers, region,
                                                    config.num_samples, selection)
