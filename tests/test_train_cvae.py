@@ -233,6 +233,41 @@ def test_evaluate_reports_categories_and_phrasings(data_root):
     assert abs(res["overall"]["l2_frame20"] - res["still_baseline"]["l2_frame20"]) < 1e-5
     assert abs(res["overall"]["l2_frame10"] - res["still_baseline"]["l2_frame10"]) < 1e-5
     assert res["overall"]["chamfer_final"] > 0
+    # ... and carries no grasped point anywhere (reach 0), over grasps the oracle moves.
+    assert res["overall"]["grasps"] > 0
+    assert abs(res["overall"]["grasp_reach"]) < 1e-6
+    assert set(res["by_task"]) == set(ds.task_id.tolist())
+    assert sum(v["count"] for v in res["by_task"].values()) == len(ds)
+
+
+def test_grasp_reach_against_numpy():
+    rng = np.random.default_rng(3)
+    gt = rng.normal(scale=0.3, size=(5, 40, 3)).astype(np.float32)
+    starts = gt[0, [7, 19, 30]] + 1e-3  # near points 7, 19 and 30
+    active = np.array([True, True, False])
+    gt[-1, 19] = gt[0, 19] + 0.05  # moves under 0.1 m: left out
+    pred = gt.copy()
+    pred[-1] = gt[0] + 0.5 * (gt[-1] - gt[0]) + rng.normal(scale=0.02, size=(40, 3))
+
+    def ref(pred, gt):
+        tot, cnt = 0.0, 0
+        for q, on in zip(starts, active):
+            j = int(np.argmin(np.linalg.norm(gt[0] - q, axis=-1)))
+            u = gt[-1, j] - gt[0, j]
+            if not on or np.linalg.norm(u) < 0.1:
+                continue
+            tot += float(np.dot(u, pred[-1, j] - pred[0, j]) / np.dot(u, u))
+            cnt += 1
+        return tot, cnt
+
+    for p in (gt, pred):
+        got = cvae.grasp_reach(jnp.asarray(p), jnp.asarray(gt), jnp.asarray(starts),
+                               jnp.asarray(active))
+        want = ref(p, gt)
+        assert int(got[1]) == want[1] == 1
+        np.testing.assert_allclose(float(got[0]), want[0], rtol=1e-5)
+    assert abs(float(cvae.grasp_reach(jnp.asarray(gt), jnp.asarray(gt), jnp.asarray(starts),
+                                      jnp.asarray(active))[0]) - 1.0) < 1e-6
 
 
 def test_script_trains_and_evaluates(subset_root, data_root, full_run, tmp_path):

@@ -466,17 +466,49 @@ def pick_phrasing(task_id: str, record_text: str, split: str, index: int, seed: 
     return phr[int(np.random.default_rng([seed, index]).integers(len(phr)))]
 
 
+# Grasped points the oracle moves less than this (metres) are left out of the reach.
+REACH_MIN_MOTION = 0.1
+
+
+def grasp_reach(pred: jax.Array, gt: jax.Array, grasp_start: jax.Array,
+                grasp_active: jax.Array, min_motion: float = REACH_MIN_MOTION):
+    """How far a plan carries the grasped points, as a fraction of the oracle's motion.
+
+    Each active grasp's point is the cloud point nearest the start of its path; its reach
+    is the projection of the predicted displacement (last frame - frame 0) onto the
+    oracle's, divided by the oracle's length: 1 = as far as the oracle, < 1 short of it.
+    L2 errors average over all points, most of which barely move, and hide a plan that
+    stops short with the few points that fold.
+
+    Args:
+      pred, gt: float [M, N, 3] predicted and oracle trajectories (frame 0 = the input).
+      grasp_start: float [G, 3] where each grasp path starts; grasp_active: bool [G].
+    Returns:
+      (sum of the reaches float [], count int []) over the active grasps whose point the
+      oracle moves at least `min_motion`.
+    """
+    j = jnp.argmin(jnp.sum((gt[0][None] - grasp_start[:, None]) ** 2, axis=-1), axis=-1)  # [G]
+    u = gt[-1, j] - gt[0, j]
+    v = pred[-1, j] - pred[0, j]
+    uu = jnp.sum(u * u, axis=-1)
+    ok = grasp_active & (uu >= min_motion ** 2)
+    ratio = jnp.sum(u * v, axis=-1) / jnp.where(ok, uu, 1.0)
+    return jnp.sum(jnp.where(ok, ratio, 0.0)), jnp.sum(ok.astype(jnp.int32))
+
+
 @functools.lru_cache(maxsize=8)
 def _metric_fn(config: CVAEConfig, z_scale: float):
     mid = min(10, config.num_frames - 1)
 
-    def one(params, gt, text, key):
+    def one(params, gt, text, key, grasp_start, grasp_active):
         pred = sample_trajectory(params, config, gt[0], text, key, z_scale)
         err = jnp.linalg.norm(pred - gt, axis=-1)  # [M, N] metres
+        reach, count = grasp_reach(pred, gt, grasp_start, grasp_active)
         return {"l2_frame10": jnp.mean(err[mid]), "l2_frame20": jnp.mean(err[-1]),
-                "chamfer_final": chamfer(pred[-1], gt[-1])}
+                "chamfer_final": chamfer(pred[-1], gt[-1]), "reach_sum": reach,
+                "reach_count": count}
 
-    return jax.jit(jax.vmap(one, (None, 0, 0, 0)))
+    return jax.jit(jax.vmap(one, (None, 0, 0, 0, 0, 0)))
 
 
 def evaluate(params, config: CVAEConfig, data_root: str | Path, encoder=None,
@@ -488,8 +520,10 @@ def evaluate(params, config: CVAEConfig, data_root: str | Path, encoder=None,
     a held-out paraphrase of its task), one trajectory is sampled from the prior
     (`z_scale` multiplies z; 0 = the mode) from the record's frame 0. Metrics: mean
     per-point L2 error at frame 10 and at the last frame (20), symmetric Chamfer distance
-    of the last frame. Returns {"overall": {...}, "by_category": {cat: {phr: {...}}},
-    "by_phrasing": {phr: {...}}} with means and counts.
+    of the last frame; `grasp_reach` (the mean over the grasps of `grasp_reach`: how far
+    the plan carries the oracle's grasped points, 1 = all the way) with `grasps` counted.
+    Returns {"overall": {...}, "by_category": {cat: {phr: {...}}}, "by_phrasing": {phr:
+    {...}}, "by_task": {task: {...}} (seen phrasings)} with means and counts.
     """
     ds = load_split(data_root, split)
     encoder = default_text_encoder() if encoder is None else encoder
@@ -506,31 +540,40 @@ def evaluate(params, config: CVAEConfig, data_root: str | Path, encoder=None,
     row_of = {t: j for j, t in enumerate(uniq)}
     fn = _metric_fn(config, z_scale)
     results = {k: np.zeros(len(rows), np.float64)
-               for k in ("l2_frame10", "l2_frame20", "chamfer_final")}
+               for k in ("l2_frame10", "l2_frame20", "chamfer_final", "reach_sum", "reach_count")}
     for s in range(0, len(rows), batch_size):
         chunk = rows[s:s + batch_size]
         pad = batch_size - len(chunk)
         rec = [r[0] for r in chunk] + [chunk[0][0]] * pad
-        gt = ds.get(np.asarray(rec), fields=["trajectory"])["trajectory"]
+        got = ds.get(np.asarray(rec), fields=["trajectory", "grasp_paths", "grasp_active"])
         emb = table[[row_of[r[2]] for r in chunk] + [row_of[chunk[0][2]]] * pad]
         keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(seed), i))(
             jnp.arange(s, s + batch_size))
-        out = jax.device_get(fn(params, jnp.asarray(gt), jnp.asarray(emb), keys))
+        out = jax.device_get(fn(params, jnp.asarray(got["trajectory"]), jnp.asarray(emb), keys,
+                                jnp.asarray(got["grasp_paths"][:, :, 0]),
+                                jnp.asarray(got["grasp_active"])))
         for k in results:
             results[k][s:s + len(chunk)] = out[k][:len(chunk)]
 
     def summary(mask):
-        d = {k: float(v[mask].mean()) if mask.any() else float("nan") for k, v in results.items()}
+        d = {k: float(v[mask].mean()) if mask.any() else float("nan") for k, v in results.items()
+             if not k.startswith("reach_")}
         d["count"] = int(mask.sum())
+        grasps = int(results["reach_count"][mask].sum())
+        d["grasp_reach"] = float(results["reach_sum"][mask].sum() / grasps) if grasps else float("nan")
+        d["grasps"] = grasps
         return d
 
     ph_arr = np.array([r[1] for r in rows])
     cat_arr = np.array([str(cat[r[0]]) for r in rows], dtype=object)
+    task_arr = np.array([str(task[r[0]]) for r in rows], dtype=object)
     out = {"split": split, "num_records": n, "z_scale": z_scale, "seed": seed,
            "overall": summary(np.ones(len(rows), bool)),
            "by_phrasing": {p: summary(ph_arr == p) for p in ("seen", "unseen")},
            "by_category": {c: {p: summary((cat_arr == c) & (ph_arr == p))
-                               for p in ("seen", "unseen")} for c in sorted(set(cat_arr.tolist()))}}
+                               for p in ("seen", "unseen")} for c in sorted(set(cat_arr.tolist()))},
+           "by_task": {t: summary((task_arr == t) & (ph_arr == "seen"))
+                       for t in sorted(set(task_arr.tolist()))}}
     # The trivial baseline: the garment does not move.
     still = {"l2_frame10": [], "l2_frame20": []}
     for s in range(0, n, 64):
