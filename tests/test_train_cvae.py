@@ -270,6 +270,35 @@ def test_grasp_reach_against_numpy():
                                       jnp.asarray(active))[0]) - 1.0) < 1e-6
 
 
+def test_motion_weighted_mse_against_numpy():
+    from mfjax.models.trajectory_cvae import TrajectoryCVAE, normalize
+    model = TrajectoryCVAE(TINY)
+    params = jax.jit(cvae.init_params, static_argnums=0)(TINY, jax.random.key(0))
+    # A non-zero head, so predictions differ from the (still) initial guess.
+    params = jax.tree.map(lambda a: a + 0.01 * jnp.sin(jnp.arange(a.size).reshape(a.shape)),
+                          params)
+    rng = np.random.default_rng(5)
+    traj = np.repeat(rng.normal(scale=0.2, size=(1, TINY.num_points, 3)), TINY.num_frames, 0)
+    ramp = np.linspace(0, 1, TINY.num_frames)[:, None, None]
+    traj[:, :10] += ramp * np.array([0.3, 0.0, 0.1])  # ten points fold, the rest stay
+    traj = jnp.asarray(traj, jnp.float32)
+    text, key = jnp.ones(TINY.text_dim), jax.random.key(2)
+    pn, _, scale = normalize(traj[0])
+    target = np.asarray((traj[1:] - traj[0][None]) / scale)
+    pred = np.asarray(model.apply(params, pn, jnp.asarray(target), text, key)[0])
+    plain = cvae.sample_loss(params, model, cvae.TrainConfig(), traj, text, key)["mse"]
+    np.testing.assert_allclose(float(plain), np.mean((pred - target) ** 2), rtol=1e-5)
+    gamma = 3.0
+    moved = np.linalg.norm(target[-1], axis=-1)
+    w = 1.0 + gamma * moved / moved.max()
+    w = w / w.mean()
+    want = np.mean((pred - target) ** 2 * w[None, :, None])
+    got = cvae.sample_loss(params, model, cvae.TrainConfig(motion_weight=gamma), traj, text,
+                           key)["mse"]
+    np.testing.assert_allclose(float(got), want, rtol=1e-5)
+    assert not np.isclose(float(got), float(plain), rtol=1e-3)
+
+
 def test_script_trains_and_evaluates(subset_root, data_root, full_run, tmp_path):
     """`python -m experiments.train_cvae` with precomputed embeddings: the same run as
     FIT gives the same parameters; --eval-only reproduces the evaluation."""

@@ -56,6 +56,11 @@ class TrainConfig(JsonConfig):
     `camera_prob` (default 0: off) the observation is what the top-down D435 sees
     (`training.camera_aug`: points under other layers replaced, depth noise), applied
     after the start frame is chosen.
+
+    `motion_weight` (gamma, default 0: the plain mean) weights each point's squared error
+    by 1 + gamma * |its final offset| / |the largest final offset|, normalised to mean 1
+    over the points: the few points that fold (a sleeve, a leg) otherwise weigh little
+    against the many that stay, and the plan stops short with them (`grasp_reach`).
     """
 
     steps: int = 4000
@@ -78,6 +83,7 @@ class TrainConfig(JsonConfig):
     height_scale: tuple[float, float] = (0.9, 1.1)
     paraphrase: bool = True
     camera_prob: float = 0.0
+    motion_weight: float = 0.0
 
 
 # --------------------------------------------------------------------------- augmentation
@@ -138,7 +144,13 @@ def sample_loss(params, model: TrajectoryCVAE, tc: TrainConfig, traj: jax.Array,
     pn, _, scale = normalize(p0)
     target = (traj[1:] - p0[None]) / scale
     pred, mu, logvar = model.apply(params, pn, target, text, key)
-    mse = jnp.mean((pred - target) ** 2)
+    if tc.motion_weight > 0:
+        moved = jnp.linalg.norm(target[-1], axis=-1)  # [N]
+        w = 1.0 + tc.motion_weight * moved / jnp.maximum(jnp.max(moved), 1e-9)
+        w = w / jnp.mean(w)
+        mse = jnp.mean((pred - target) ** 2 * w[None, :, None])
+    else:
+        mse = jnp.mean((pred - target) ** 2)
     kl = -0.5 * jnp.sum(1.0 + logvar - mu ** 2 - jnp.exp(logvar))
     out = {"mse": mse, "kl": kl}
     loss = mse + tc.beta_kl * kl
