@@ -94,8 +94,6 @@ def train_config(args):
                      save_every=args.save_every, log_every=args.log_every,
                      rotation_deg=args.rotation_deg, paraphrase=not args.no_paraphrase,
                      camera_prob=args.camera_prob, motion_weight=args.motion_weight)
-    if args.motion_weight < 0:
-        raise SystemExit(f"train_cvae: --motion-weight must be >= 0, got {args.motion_weight}")
     if args.no_augment:
         tc = dataclasses.replace(tc, start_frame_prob=0.0, occlusion_prob=0.0,
                                  rotation_deg=0.0, height_scale=(1.0, 1.0), camera_prob=0.0)

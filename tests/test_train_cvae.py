@@ -299,6 +299,16 @@ def test_motion_weighted_mse_against_numpy():
     assert not np.isclose(float(got), float(plain), rtol=1e-3)
 
 
+def test_negative_motion_weight_is_refused():
+    r = 8
+    pool = cvae.TextPool(table=np.zeros((1, TINY.text_dim), np.float32),
+                         cand=np.zeros((1, 1), np.int32), count=np.ones(1, np.int32),
+                         group_of_record=np.zeros(r, np.int32), texts=["x"])
+    traj = np.zeros((r, TINY.num_frames, TINY.num_points, 3), np.float32)
+    with pytest.raises(ValueError, match="motion_weight"):
+        cvae.make_trainer(TINY, cvae.TrainConfig(batch_size=r, motion_weight=-1.0), traj, pool)
+
+
 def test_script_trains_and_evaluates(subset_root, data_root, full_run, tmp_path):
     """`python -m experiments.train_cvae` with precomputed embeddings: the same run as
     FIT gives the same parameters; --eval-only reproduces the evaluation."""

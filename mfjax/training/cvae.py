@@ -341,6 +341,8 @@ def make_trainer(model_config: CVAEConfig, tc: TrainConfig, trajectories: np.nda
         raise ValueError("text pool and trajectories disagree on the record count")
     if r < tc.batch_size:
         raise ValueError(f"{r} training records are fewer than the batch size {tc.batch_size}")
+    if tc.motion_weight < 0:
+        raise ValueError(f"TrainConfig.motion_weight must be >= 0, got {tc.motion_weight}")
     mesh = mesh_lib.make_mesh(devices)
     mesh_lib.check_batch_size(tc.batch_size, mesh)
     data = {
@@ -532,8 +534,8 @@ def evaluate(params, config: CVAEConfig, data_root: str | Path, encoder=None,
     a held-out paraphrase of its task), one trajectory is sampled from the prior
     (`z_scale` multiplies z; 0 = the mode) from the record's frame 0. Metrics: mean
     per-point L2 error at frame 10 and at the last frame (20), symmetric Chamfer distance
-    of the last frame; `grasp_reach` (the mean over the grasps of `grasp_reach`: how far
-    the plan carries the oracle's grasped points, 1 = all the way) with `grasps` counted.
+    of the last frame; `grasp_reach`, the mean over the counted `grasps` of how far the
+    plan carries the oracle's grasped points (the function `grasp_reach`; 1 = all the way).
     Returns {"overall": {...}, "by_category": {cat: {phr: {...}}}, "by_phrasing": {phr:
     {...}}, "by_task": {task: {...}} (seen phrasings)} with means and counts.
     """
@@ -551,8 +553,8 @@ def evaluate(params, config: CVAEConfig, data_root: str | Path, encoder=None,
     table = np.asarray(encoder.encode(uniq), np.float32)
     row_of = {t: j for j, t in enumerate(uniq)}
     fn = _metric_fn(config, z_scale)
-    results = {k: np.zeros(len(rows), np.float64)
-               for k in ("l2_frame10", "l2_frame20", "chamfer_final", "reach_sum", "reach_count")}
+    means = ("l2_frame10", "l2_frame20", "chamfer_final")  # per row, averaged over rows
+    results = {k: np.zeros(len(rows), np.float64) for k in means + ("reach_sum", "reach_count")}
     for s in range(0, len(rows), batch_size):
         chunk = rows[s:s + batch_size]
         pad = batch_size - len(chunk)
@@ -568,8 +570,7 @@ def evaluate(params, config: CVAEConfig, data_root: str | Path, encoder=None,
             results[k][s:s + len(chunk)] = out[k][:len(chunk)]
 
     def summary(mask):
-        d = {k: float(v[mask].mean()) if mask.any() else float("nan") for k, v in results.items()
-             if not k.startswith("reach_")}
+        d = {k: float(results[k][mask].mean()) if mask.any() else float("nan") for k in means}
         d["count"] = int(mask.sum())
         grasps = int(results["reach_count"][mask].sum())
         d["grasp_reach"] = float(results["reach_sum"][mask].sum() / grasps) if grasps else float("nan")
