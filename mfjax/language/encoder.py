@@ -110,6 +110,25 @@ def _pick_bucket(n: int, buckets: Sequence[int]) -> int:
     return buckets[-1]
 
 
+def _load_tokenizer(path: Path, max_length: int):
+    """The WordPiece tokenizer of tokenizer.json without padding (the encoder pads to its
+    buckets) and truncated to `max_length`; returns an object whose `encode_batch(texts)`
+    gives encodings with `.ids`.
+
+    tokenizers 0.x sets these on the `Tokenizer` itself; 1.x removed those methods and
+    encodes through a `CompiledTokenizer` made from a configured `Tokenizer`.
+    """
+    import tokenizers
+    tok = tokenizers.Tokenizer.from_file(str(path))
+    if hasattr(tok, "no_padding"):  # tokenizers < 1
+        tok.no_padding()
+        tok.enable_truncation(max_length=max_length)
+        return tok
+    tok.padding = None
+    tok.truncation = tokenizers.Truncation(max_length=max_length)
+    return tok.compile()
+
+
 class MiniLMEncoder:
     """all-MiniLM-L6-v2 in Flax: `encode(texts) -> float32 [B, 384]`, unit-norm rows.
 
@@ -128,7 +147,6 @@ class MiniLMEncoder:
                  batch_buckets: Sequence[int] = DEFAULT_BATCH_BUCKETS,
                  precision: str = "highest"):
         from safetensors.numpy import load_file
-        from tokenizers import Tokenizer
 
         self.model_dir = Path(model_dir) if model_dir is not None else find_model_dir()
         self.config = BertConfig.from_json(self.model_dir / "config.json")
@@ -158,9 +176,7 @@ class MiniLMEncoder:
         self.max_length = length_buckets[-1]
         self.precision = precision
 
-        self.tokenizer = Tokenizer.from_file(str(self.model_dir / "tokenizer.json"))
-        self.tokenizer.no_padding()
-        self.tokenizer.enable_truncation(max_length=self.max_length)
+        self.tokenizer = _load_tokenizer(self.model_dir / "tokenizer.json", self.max_length)
 
         weights = load_file(str(self.model_dir / "model.safetensors"))
         self.params = jax.device_put(load_bert_params(weights, self.config))
