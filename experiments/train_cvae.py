@@ -51,10 +51,6 @@ def parse_args(argv=None):
     p.add_argument("--motion-weight", type=float, default=0.0,
                    help="weight each point's error by 1 + this x its final motion / the "
                         "largest (mean 1); 0: the plain mean")
-    p.add_argument("--prior-weight", type=float, default=0.0,
-                   help="also train the decoding at the prior's mode z = 0 (what the closed "
-                        "loop plans with), weighted by this (Sohn et al. 2015's hybrid "
-                        "objective); 0: the plain CVAE loss")
     p.add_argument("--no-augment", action="store_true", help="turn every augmentation off")
     p.add_argument("--camera-prob", type=float, default=TrainConfig.camera_prob,
                    help="augmentation: probability of training on the top-down camera's view "
@@ -97,8 +93,7 @@ def train_config(args):
                      beta_kl=args.beta, chamfer_weight=args.chamfer_weight, seed=args.seed,
                      save_every=args.save_every, log_every=args.log_every,
                      rotation_deg=args.rotation_deg, paraphrase=not args.no_paraphrase,
-                     camera_prob=args.camera_prob, motion_weight=args.motion_weight,
-                     prior_weight=args.prior_weight)
+                     camera_prob=args.camera_prob, motion_weight=args.motion_weight)
     if args.no_augment:
         tc = dataclasses.replace(tc, start_frame_prob=0.0, occlusion_prob=0.0,
                                  rotation_deg=0.0, height_scale=(1.0, 1.0), camera_prob=0.0)

@@ -309,44 +309,6 @@ def test_negative_motion_weight_is_refused():
         cvae.make_trainer(TINY, cvae.TrainConfig(batch_size=r, motion_weight=-1.0), traj, pool)
 
 
-def test_prior_mode_loss_matches_the_generated_plan():
-    """prior_weight adds alpha x the error of what `generate` plans at z_scale 0."""
-    from mfjax.models.trajectory_cvae import TrajectoryCVAE, normalize
-    model = TrajectoryCVAE(TINY)
-    params = jax.jit(cvae.init_params, static_argnums=0)(TINY, jax.random.key(0))
-    params = jax.tree.map(lambda a: a + 0.01 * jnp.cos(jnp.arange(a.size).reshape(a.shape)),
-                          params)
-    rng = np.random.default_rng(6)
-    traj = np.repeat(rng.normal(scale=0.2, size=(1, TINY.num_points, 3)), TINY.num_frames, 0)
-    traj[:, :12] += np.linspace(0, 1, TINY.num_frames)[:, None, None] * np.array([0.2, 0.1, 0.1])
-    traj = jnp.asarray(traj, jnp.float32)
-    text, key = jnp.ones(TINY.text_dim), jax.random.key(3)
-    pn, _, scale = normalize(traj[0])
-    target = np.asarray((traj[1:] - traj[0][None]) / scale)
-    # The plan the closed loop makes (z = 0) from the same conditioning key.
-    mode = np.asarray(model.apply(params, pn, text, key, 0.0, method=TrajectoryCVAE.generate))
-    plain = cvae.sample_loss(params, model, cvae.TrainConfig(), traj, text, key)
-    alpha = 0.7
-    hyb = cvae.sample_loss(params, model, cvae.TrainConfig(prior_weight=alpha), traj, text, key)
-    np.testing.assert_allclose(float(hyb["mse"]), float(plain["mse"]), rtol=1e-5)
-    np.testing.assert_allclose(float(hyb["kl"]), float(plain["kl"]), rtol=1e-5)
-    want_mode = np.mean((mode - target) ** 2)
-    np.testing.assert_allclose(float(hyb["mse_mode"]), want_mode, rtol=1e-5)
-    np.testing.assert_allclose(float(hyb["loss"]), float(plain["loss"]) + alpha * want_mode,
-                               rtol=1e-5)
-    assert want_mode > 0 and "mse_mode" not in plain
-
-
-def test_negative_prior_weight_is_refused():
-    r = 8
-    pool = cvae.TextPool(table=np.zeros((1, TINY.text_dim), np.float32),
-                         cand=np.zeros((1, 1), np.int32), count=np.ones(1, np.int32),
-                         group_of_record=np.zeros(r, np.int32), texts=["x"])
-    traj = np.zeros((r, TINY.num_frames, TINY.num_points, 3), np.float32)
-    with pytest.raises(ValueError, match="prior_weight"):
-        cvae.make_trainer(TINY, cvae.TrainConfig(batch_size=r, prior_weight=-0.5), traj, pool)
-
-
 def test_script_trains_and_evaluates(subset_root, data_root, full_run, tmp_path):
     """`python -m experiments.train_cvae` with precomputed embeddings: the same run as
     FIT gives the same parameters; --eval-only reproduces the evaluation."""

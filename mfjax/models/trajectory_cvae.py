@@ -172,7 +172,6 @@ class TrajectoryCVAE(nn.Module):
     Methods (one cloud):
       __call__(points [N,3], offsets [F,N,3], text [D], key) ->
           (pred_offsets [F,N,3], mu [Z], logvar [Z])   # posterior sample, for training
-      with_mode(points, offsets, text, key) -> (pred, pred_at_z0, mu, logvar)  # hybrid loss
       generate(points [N,3], text [D], key, z_scale=1.0) -> offsets [F,N,3]   # prior
     """
 
@@ -242,17 +241,6 @@ class TrajectoryCVAE(nn.Module):
         mu, logvar = self.encode_posterior(cond, offsets)
         z = mu + jnp.exp(0.5 * logvar) * jax.random.normal(k_z, mu.shape)
         return self.decode(cond, z, points), mu, logvar
-
-    def with_mode(self, points, offsets, text, key):
-        """As `__call__`, plus the decoding at the prior's mode (z = 0, what the closed
-        loop plans with) from the same conditioning: (pred [F,N,3], pred_mode [F,N,3],
-        mu [Z], logvar [Z])."""
-        k_fps, k_z = jax.random.split(key)
-        cond = self._condition(points, text, k_fps)
-        mu, logvar = self.encode_posterior(cond, offsets)
-        z = mu + jnp.exp(0.5 * logvar) * jax.random.normal(k_z, mu.shape)
-        return (self.decode(cond, z, points), self.decode(cond, jnp.zeros_like(mu), points),
-                mu, logvar)
 
     def generate(self, points, text, key, z_scale=1.0):
         k_fps, k_z = jax.random.split(key)

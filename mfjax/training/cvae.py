@@ -61,12 +61,6 @@ class TrainConfig(JsonConfig):
     by 1 + gamma * |its final offset| / |the largest final offset|, normalised to mean 1
     over the points: the few points that fold (a sleeve, a leg) otherwise weigh little
     against the many that stay, and the plan stops short with them (`grasp_reach`).
-
-    `prior_weight` (alpha, default 0: the plain CVAE loss) adds alpha x the same error of
-    the decoding at the prior's mode z = 0, the latent the closed loop plans with (the
-    hybrid CVAE + GSNN objective of Sohn et al. 2015): the posterior loss alone trains
-    the decoder only at posterior samples, so at z = 0 it returns a blend of them, a plan
-    that stops short where the oracles differ in how far they fold.
     """
 
     steps: int = 4000
@@ -90,7 +84,6 @@ class TrainConfig(JsonConfig):
     paraphrase: bool = True
     camera_prob: float = 0.0
     motion_weight: float = 0.0
-    prior_weight: float = 0.0
 
 
 # --------------------------------------------------------------------------- augmentation
@@ -150,24 +143,17 @@ def sample_loss(params, model: TrajectoryCVAE, tc: TrainConfig, traj: jax.Array,
     p0 = traj[0]
     pn, _, scale = normalize(p0)
     target = (traj[1:] - p0[None]) / scale
-    if tc.prior_weight > 0:
-        pred, pred_mode, mu, logvar = model.apply(params, pn, target, text, key,
-                                                  method=TrajectoryCVAE.with_mode)
-    else:
-        pred, mu, logvar = model.apply(params, pn, target, text, key)
+    pred, mu, logvar = model.apply(params, pn, target, text, key)
     if tc.motion_weight > 0:
         moved = jnp.linalg.norm(target[-1], axis=-1)  # [N]
         w = 1.0 + tc.motion_weight * moved / jnp.maximum(jnp.max(moved), 1e-9)
-        w = (w / jnp.mean(w))[None, :, None]
+        w = w / jnp.mean(w)
+        mse = jnp.mean((pred - target) ** 2 * w[None, :, None])
     else:
-        w = 1.0
-    mse = jnp.mean((pred - target) ** 2 * w)
+        mse = jnp.mean((pred - target) ** 2)
     kl = -0.5 * jnp.sum(1.0 + logvar - mu ** 2 - jnp.exp(logvar))
     out = {"mse": mse, "kl": kl}
     loss = mse + tc.beta_kl * kl
-    if tc.prior_weight > 0:
-        out["mse_mode"] = jnp.mean((pred_mode - target) ** 2 * w)
-        loss = loss + tc.prior_weight * out["mse_mode"]
     if tc.chamfer_weight > 0:
         cd = chamfer(pn + pred[-1], pn + target[-1])
         out["chamfer"] = cd
@@ -357,8 +343,6 @@ def make_trainer(model_config: CVAEConfig, tc: TrainConfig, trajectories: np.nda
         raise ValueError(f"{r} training records are fewer than the batch size {tc.batch_size}")
     if tc.motion_weight < 0:
         raise ValueError(f"TrainConfig.motion_weight must be >= 0, got {tc.motion_weight}")
-    if tc.prior_weight < 0:
-        raise ValueError(f"TrainConfig.prior_weight must be >= 0, got {tc.prior_weight}")
     mesh = mesh_lib.make_mesh(devices)
     mesh_lib.check_batch_size(tc.batch_size, mesh)
     data = {
