@@ -2,6 +2,7 @@
 
   python -m experiments.bench_sim [--batch B ...] [--vs-mujoco] [--quick] [--garments]
   python -m experiments.bench_sim --oracle 8 [--solvers jacobi,gauss_seidel]
+  python -m experiments.bench_sim --batch 1024 --steps 4 --profile DIR   # kernel breakdown
 
 Prints one JSON object per line: device kind, batch, vertices per garment, substeps,
 iterations, self-collision on/off, compile seconds (apart from the run), simulated
@@ -19,6 +20,9 @@ with self-collision at batch >= 1024:  python -m experiments.bench_sim --batch 1
 from __future__ import annotations
 
 import argparse
+import collections
+import glob
+import gzip
 import json
 import time
 
@@ -39,7 +43,7 @@ def _meshes(n_garments: int, use_garments: bool, side: int):
 
 
 def bench_ours(batch: int, steps: int, self_collision: bool, use_garments: bool, side: int,
-               params: sim.SimParams, distinct: int = 16):
+               params: sim.SimParams, distinct: int = 16, profile: str | None = None):
   base = _meshes(min(batch, distinct), use_garments, side)
   model, mask = sim.build_batch(base, params)
   reps = -(-batch // len(base))
@@ -63,6 +67,10 @@ def bench_ours(batch: int, steps: int, self_collision: bool, use_garments: bool,
   wall = time.perf_counter() - t0
   s, _ = out
   v = int(np.max(np.asarray(model.num_vertices)))
+  prof = None
+  if profile:
+    prof = profile_run(compiled, (model, s, ctrl),
+                       f"{profile}/b{batch}_sc{int(self_collision)}_{params.stretch_solver}")
   sim_s = steps * float(params.dt)
   bits = np.bitwise_or.reduce(np.asarray(s.error_bits))
   # Neighbour-list builds per step (the list is rebuilt only when the vertices moved
@@ -80,7 +88,40 @@ def bench_ours(batch: int, steps: int, self_collision: bool, use_garments: bool,
       max_builds_per_step=params.substeps // params.collision_every,
       neighbour_slots_used=slots if self_collision else None,
       neighbour_capacity=int(model.neighbour_capacity),
-      error_bits=sim.describe_errors(int(bits)))
+      error_bits=sim.describe_errors(int(bits)),
+      **({"profile": prof} if prof is not None else {}))
+
+
+def kernel_summary(trace_events: list, top: int = 40) -> dict:
+  """Device time per kernel of a Chrome / perfetto trace (the `traceEvents` list).
+
+  Sums the durations of complete events ("ph": "X") on processes whose name contains
+  "/device:" (the accelerator's streams in a `jax.profiler` trace; host threads are left
+  out). Returns {"device_ms": total, "launches": count, "kernels": [[name, ms, count],
+  ...]} with the `top` kernels by total time, largest first.
+  """
+  names = {e["pid"]: e.get("args", {}).get("name", "") for e in trace_events
+           if e.get("ph") == "M" and e.get("name") == "process_name"}
+  total, count = collections.Counter(), collections.Counter()
+  for e in trace_events:
+    if e.get("ph") == "X" and "/device:" in names.get(e.get("pid"), ""):
+      total[e["name"]] += float(e.get("dur", 0.0))
+      count[e["name"]] += 1
+  return {"device_ms": round(sum(total.values()) / 1e3, 3), "launches": sum(count.values()),
+          "kernels": [[n, round(t / 1e3, 3), count[n]] for n, t in total.most_common(top)]}
+
+
+def profile_run(run, args, trace_dir: str) -> dict:
+  """Runs the compiled `run(*args)` once under `jax.profiler.trace` into `trace_dir`
+  and summarises its perfetto trace (`kernel_summary`)."""
+  with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
+    jax.block_until_ready(run(*args))
+  files = sorted(glob.glob(f"{trace_dir}/**/perfetto_trace.json.gz", recursive=True))
+  if not files:
+    raise RuntimeError(f"no perfetto trace written under {trace_dir}")
+  with gzip.open(files[-1]) as f:
+    trace = json.load(f)
+  return kernel_summary(trace["traceEvents"] if isinstance(trace, dict) else trace)
 
 
 def bench_mujoco(num_vertices: int, selfcollide: bool, seconds: float):
@@ -156,6 +197,9 @@ def main(argv=None):
                        "--solvers and print the oracle success; skips the speed runs")
   ap.add_argument("--solvers", default="jacobi,gauss_seidel")
   ap.add_argument("--resolution", type=int, default=600, help="vertices per garment (--oracle)")
+  ap.add_argument("--profile", metavar="DIR",
+                  help="also trace one more rollout per configuration into DIR and add the "
+                       "device time per kernel (the 40 largest) to its line")
   args = ap.parse_args(argv)
   if args.oracle:
     for r in oracle_success(args.oracle, args.solvers.split(","), args.resolution):
@@ -168,7 +212,7 @@ def main(argv=None):
   ours = {}
   for b in batches:
     for sc in (False, True):
-      r = bench_ours(b, steps, sc, args.garments, args.side, params)
+      r = bench_ours(b, steps, sc, args.garments, args.side, params, profile=args.profile)
       ours[(b, sc)] = r
       print(json.dumps(r), flush=True)
   if args.vs_mujoco:

@@ -1,0 +1,40 @@
+"""experiments.bench_sim's kernel breakdown (--profile)."""
+
+import collections
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from experiments.bench_sim import kernel_summary, profile_run
+
+
+def test_kernel_summary_against_a_direct_count():
+  rng = np.random.default_rng(0)
+  meta = [{"ph": "M", "name": "process_name", "pid": 1, "args": {"name": "/device:GPU:0"}},
+          {"ph": "M", "name": "process_name", "pid": 2, "args": {"name": "/host:CPU"}}]
+  events, want, want_n = [], collections.Counter(), collections.Counter()
+  for _ in range(300):
+    pid, name, dur = int(rng.integers(1, 3)), f"fusion.{rng.integers(0, 7)}", float(rng.uniform(1, 50))
+    events.append({"ph": "X", "pid": pid, "name": name, "dur": dur, "ts": 0})
+    if pid == 1:
+      want[name] += dur
+      want_n[name] += 1
+  events.append({"ph": "i", "pid": 1, "name": "marker", "ts": 0})  # not a complete event
+  got = kernel_summary(meta + events, top=3)
+  assert got["launches"] == sum(want_n.values())
+  assert abs(got["device_ms"] - sum(want.values()) / 1e3) < 1e-3
+  assert [k[0] for k in got["kernels"]] == [n for n, _ in want.most_common(3)]
+  for name, ms, n in got["kernels"]:
+    assert abs(ms - want[name] / 1e3) < 1e-3 and n == want_n[name]
+
+
+def test_profile_run_reads_the_trace_it_wrote(tmp_path):
+  f = jax.jit(lambda x: jnp.sin(x) @ x.T).lower(jnp.ones((64, 64))).compile()
+  out = profile_run(f, (jnp.ones((64, 64)),), str(tmp_path / "trace"))
+  assert set(out) == {"device_ms", "launches", "kernels"}
+  # The CPU backend's ops run on host threads, which the summary leaves out.
+  if jax.default_backend() == "cpu":
+    assert out["launches"] == 0
+  else:
+    assert out["launches"] > 0 and out["device_ms"] > 0
