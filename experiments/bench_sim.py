@@ -67,17 +67,13 @@ def bench_ours(batch: int, steps: int, self_collision: bool, use_garments: bool,
   wall = time.perf_counter() - t0
   s, _ = out
   v = int(np.max(np.asarray(model.num_vertices)))
-  prof = None
-  if profile:
-    prof = profile_run(compiled, (model, s, ctrl),
-                       f"{profile}/b{batch}_sc{int(self_collision)}_{params.stretch_solver}")
   sim_s = steps * float(params.dt)
   bits = np.bitwise_or.reduce(np.asarray(s.error_bits))
   # Neighbour-list builds per step (the list is rebuilt only when the vertices moved
   # enough; at most substeps / collision_every) and the neighbour slots in use at the end.
   builds = float(np.mean(np.asarray(s.neighbour_builds) - np.asarray(state.neighbour_builds)))
   slots = int(np.max(np.sum(np.any(np.asarray(s.collision_mask), axis=-1), axis=-1)))
-  return dict(
+  rec = dict(
       sim="mfjax-xpbd", device=jax.devices()[0].device_kind, batch=batch, vertices=v,
       substeps=params.substeps, iterations=params.iterations, self_collision=self_collision,
       stretch_solver=params.stretch_solver,
@@ -88,8 +84,12 @@ def bench_ours(batch: int, steps: int, self_collision: bool, use_garments: bool,
       max_builds_per_step=params.substeps // params.collision_every,
       neighbour_slots_used=slots if self_collision else None,
       neighbour_capacity=int(model.neighbour_capacity),
-      error_bits=sim.describe_errors(int(bits)),
-      **({"profile": prof} if prof is not None else {}))
+      error_bits=sim.describe_errors(int(bits)))
+  if profile:
+    rec["profile"] = profile_run(
+        compiled, (model, s, ctrl),
+        f"{profile}/b{batch}_sc{int(self_collision)}_{params.stretch_solver}")
+  return rec
 
 
 def kernel_summary(trace_events: list, top: int = 40) -> dict:
