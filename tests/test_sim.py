@@ -136,6 +136,21 @@ def test_hash_pairs_equal_brute_force():
   full = jax.jit(jax.vmap(collision._corrections_all_slots, in_axes=(0, None, None, 0, 0, None, None)))
   for a, b in zip(fast(*batched, 0.012, 0.4), full(*batched, 0.012, 0.4)):
     np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-9)
+  # The accelerators' batch rule (one branch for the batch, from the slots any garment
+  # uses), run here on the CPU; and every bucket, with the slot count given directly.
+  used = np.nonzero(np.any(np.asarray(batched[4]), axis=(0, 2)))[0]
+  n_used = collision.slots_in_use(batched[4])
+  assert int(n_used) == used.max() + 1
+  rule = jax.jit(jax.vmap(collision._corrections_first_slots,
+                          in_axes=(0, None, None, 0, 0, None, None, None)))
+  want = full(*batched, 0.012, 0.4)
+  for n in {int(n_used), m.neighbour_capacity}:
+    for a, b in zip(rule(*batched, 0.012, 0.4, n), want):
+      np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-9)
+  short = rule(*batched, 0.012, 0.4, 1)  # too few slots: a different (smaller) sum
+  assert int(n_used) > 1 and not np.allclose(np.asarray(short[1]), np.asarray(want[1]))
+  assert collision._slot_buckets(16) == (0, 1, 2, 4, 8, 16)
+  assert collision._slot_buckets(48) == (0, 1, 2, 4, 8, 16, 32, 48)
   loss = lambda f: lambda y: jnp.sum(f(y, *args[1:])[0] ** 2)
   np.testing.assert_allclose(np.asarray(jax.jit(jax.grad(loss(collision.collision_corrections)))(args[0])),
                              np.asarray(jax.jit(jax.grad(loss(collision._corrections_all_slots)))(args[0])),

@@ -273,36 +273,57 @@ def _corrections_all_slots(x, x0, w, nbr, nbr_mask, distance, friction):
   return dx, count
 
 
-def _corrections_used_slots(x, x0, w, nbr, nbr_mask, distance, friction, used):
-  """As `_corrections_all_slots`, computing only the slots k with used[k] (a real branch
-  per slot; the skipped slots would add exactly zero)."""
-  disp = x - x0
-  dx = jnp.zeros_like(x)
-  count = jnp.zeros_like(w)
-  for k in range(nbr.shape[0]):
-    def add(carry, k=k):
-      ddx, dc = _slot_correction(x, disp, w, nbr[k], nbr_mask[k], distance, friction)
-      return carry[0] + ddx, carry[1] + dc
-    dx, count = jax.lax.cond(used[k], add, lambda carry: carry, (dx, count))
-  return dx, count
+def _slot_buckets(num_slots: int) -> tuple[int, ...]:
+  """Static slot counts the contact pass is compiled for: 0, 1, 2, 4, ... and K."""
+  out, b = [0], 1
+  while b < num_slots:
+    out.append(b)
+    b *= 2
+  return tuple(out) + (num_slots,)
+
+
+def slots_in_use(nbr_mask: jax.Array) -> jax.Array:
+  """int32 []: one past the last slot any vertex uses (nbr_mask bool [..., K, V])."""
+  used = jnp.any(nbr_mask, axis=tuple(i for i in range(nbr_mask.ndim) if i != nbr_mask.ndim - 2))
+  return jnp.max(jnp.where(used, jnp.arange(1, used.shape[0] + 1), 0)).astype(jnp.int32)
+
+
+def _corrections_first_slots(x, x0, w, nbr, nbr_mask, distance, friction, n_used):
+  """As `_corrections_all_slots`, over the first `bucket >= n_used` slots only: one
+  branch (`lax.switch`) among the `_slot_buckets` counts. Slots from `n_used` on are
+  unused, so they would add exactly zero."""
+  buckets = _slot_buckets(nbr.shape[-2])
+
+  def first(b):
+    def run(args):
+      xs, x0s, ws, nb, nm = args
+      if b == 0:
+        return jnp.zeros_like(xs), jnp.zeros_like(ws)
+      return _corrections_all_slots(xs, x0s, ws, nb[..., :b, :], nm[..., :b, :], distance,
+                                    friction)
+    return run
+
+  index = jnp.searchsorted(jnp.asarray(buckets, jnp.int32), n_used, side="left")
+  return jax.lax.switch(index, [first(b) for b in buckets], (x, x0, w, nbr, nbr_mask))
 
 
 @custom_vmap
 def _corrections_skipping(x, x0, w, nbr, nbr_mask, distance, friction):
-  return _corrections_used_slots(x, x0, w, nbr, nbr_mask, distance, friction,
-                                 jnp.any(nbr_mask, axis=1))
+  return _corrections_first_slots(x, x0, w, nbr, nbr_mask, distance, friction,
+                                  slots_in_use(nbr_mask))
 
 
 @_corrections_skipping.def_vmap
 def _corrections_skipping_rule(axis_size, in_batched, *args):
   args = _batch_all(axis_size, in_batched, args)
   if jax.default_backend() == "cpu":
-    # Garment by garment, each skipping the slots it does not use.
+    # Garment by garment, each computing the slots it uses.
     out = jax.lax.map(lambda a: _corrections_skipping(*a), args)
   else:
-    # One batch: skip the slots no garment uses.
-    used = jnp.any(args[4], axis=(0, 2))
-    out = jax.vmap(_corrections_used_slots, in_axes=(0,) * 7 + (None,))(*args, used)
+    # One batch, one branch: the slots some garment uses. (A branch costs the host one
+    # wait for the device: one per pass, not one per slot.)
+    n_used = slots_in_use(args[4])
+    out = jax.vmap(_corrections_first_slots, in_axes=(0,) * 7 + (None,))(*args, n_used)
   return out, (True, True)
 
 
@@ -337,9 +358,10 @@ def collision_corrections(x: jax.Array, x0: jax.Array, w: jax.Array, nbr: jax.Ar
     (dx float32 [3, V], count float32 [V] active contacts).
 
   The lists are compacted (a vertex's partners fill its first slots), and most vertices
-  of a garment have a few partners while K is sized for the layers of a fold, so slots
-  that no vertex uses are skipped by a real branch: per garment on the CPU (under `vmap`
-  the garments run one after another), per batch elsewhere. The result is the all-slot
+  of a garment have a few partners while K is sized for the layers of a fold, so only
+  the first slots up to the last one in use are computed, rounded up to a power of two
+  (`_slot_buckets`), by one real branch: per garment on the CPU (under `vmap` the
+  garments run one after another), per batch elsewhere. The result is the all-slot
   sum (up to float rounding: the slots are fused differently); derivatives are those of
   the all-slot sum.
   """
