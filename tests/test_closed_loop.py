@@ -86,12 +86,29 @@ def test_batch_equals_single(planner, garments, stages, batch_run):
     np.testing.assert_allclose(pad["final"][0, :v], alone["final"][0, :v], atol=2e-4)
 
 
-@pytest.mark.parametrize("mode", ["no_contact", "open_loop", "next_step", "grasp_stack",
-                                  "primary_motion"])
+def test_grasp_stack_two_gripper_pinches_only_two_gripper_stages(planner, garments, stages):
+    """grasp_stack="two_gripper" folds a two-gripper stage as grasp_stack=True does and a
+    one-gripper stage (same embedding) as grasp_stack=False does."""
+    side = episode.StagePlan(["short-sleeve/left"], stages.embeddings, (1,), [1.0])
+    finals = {}
+    runs = [("two", stages, True), ("two", stages, "two_gripper"), ("one", side, False),
+            ("one", side, True), ("one", side, "two_gripper")]
+    for name, plan, stack in runs:
+        finals[name, stack] = episode.run_closed_loop(
+            planner, garments[:1], plan, seed=0, config=LOOP.replace(grasp_stack=stack))["final"][0]
+    v = garments[0].num_vertices
+    assert all(np.all(np.isfinite(f[:v])) for f in finals.values())
+    np.testing.assert_array_equal(finals["two", "two_gripper"], finals["two", True])
+    np.testing.assert_array_equal(finals["one", "two_gripper"], finals["one", False])
+    # The pinch changes the fold, so the equalities above say something.
+    assert np.abs(finals["one", True] - finals["one", False]).max() > 1e-4
+    with pytest.raises(ValueError, match="grasp_stack"):
+        LOOP.replace(grasp_stack="all").validate()
+
+
+@pytest.mark.parametrize("mode", ["no_contact", "open_loop", "next_step", "primary_motion"])
 def test_ablation_modes_run(planner, garments, stages, mode):
     switch = {"mode": mode}
-    if mode == "grasp_stack":
-        switch = {"grasp_stack": True}
     if mode == "primary_motion":  # the other side of the switch from the default
         switch = {"contact_primary_motion": 0.0 if LoopConfig().contact_primary_motion else 0.5}
     cfg = LoopConfig(replan_frames=3, max_replans=2, settle_frames=1, steps_per_frame=2,

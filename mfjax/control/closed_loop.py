@@ -73,6 +73,8 @@ class LoopConfig:
       grasps do; off (the default): at the observed point itself. Session 9 measured it
       on the shipped models (16 garments per cell): pants held-out 0.62 -> 0.75, but the
       mean over the 8 cells of 4 categories x held-out / zero-shot fell 0.88 -> 0.85.
+      "two_gripper": only in the two-gripper (bottom-up) stages, where the oracle pinches
+      the stack; the one-gripper side folds grasp the observed point.
     contact_primary_motion: at least one contact of a stage's grasp among the points its
       plan moves at least this fraction of the most (`SelectionConfig.primary_min_motion`;
       0 turns it off). Session 10 found the shipped contact model grasping a long
@@ -96,7 +98,7 @@ class LoopConfig:
     arm_splits: int = struct.field(pytree_node=False, default=3)
     camera_tile: int = struct.field(pytree_node=False, default=16)
     record_plans: bool = struct.field(pytree_node=False, default=False)
-    grasp_stack: bool = struct.field(pytree_node=False, default=False)
+    grasp_stack: bool | str = struct.field(pytree_node=False, default=False)
     contact_primary_motion: float = struct.field(pytree_node=False, default=0.5)
 
     def validate(self) -> "LoopConfig":
@@ -110,6 +112,9 @@ class LoopConfig:
             raise ValueError("LoopConfig.arm_splits and camera_tile must be >= 1")
         if not 1 <= self.replan_frames <= 20:
             raise ValueError(f"replan_frames must be in 1..20, got {self.replan_frames}")
+        if self.grasp_stack not in (False, True, "two_gripper"):
+            raise ValueError(f"LoopConfig.grasp_stack must be False, True or 'two_gripper', "
+                             f"got {self.grasp_stack!r}")
         if not 0.0 <= self.contact_primary_motion < 1.0:
             raise ValueError(f"contact_primary_motion must be in [0, 1), got {self.contact_primary_motion}")
         if self.max_replans < 1 or self.settle_frames < 0 or self.steps_per_frame < 1:
@@ -236,6 +241,8 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
     frames_all, contacts_all, valid_all, used_all, plans_all = [], [], [], [], []
     for s, num_grippers in enumerate(stage_grippers):
         lower_half = bool(stage_lower_half[s])
+        stack_grasp = bool(config.grasp_stack) and (
+            config.grasp_stack != "two_gripper" or num_grippers == 2)
         emb = stage_embeddings[s]
         key, k_stage = jax.random.split(key)
 
@@ -323,9 +330,9 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
             blend = (jnp.arange(1, k + 1, dtype=jnp.float32) / k)[None, :, None]
             way = path + blend * (d_end - disp)[:, None, :]
             active = valid & ~now_done
-            grip0 = pinch_points(pts, p0) if config.grasp_stack else p0
+            grip0 = pinch_points(pts, p0) if stack_grasp else p0
             start = jnp.where((r == 0)[None, None] | ~st.gripper_on[:, None], grip0, st.gripper_pos)
-            if config.grasp_stack:
+            if stack_grasp:
                 # The gripper keeps its offset from the held point: the point follows its plan.
                 way = way + (start - p0)[:, None, :]
             way = jnp.where(active[:, None, None], way, start[:, None, :])
