@@ -45,6 +45,9 @@ ABLATIONS = {
     "Ours w/o closed loop": dict(mode="open_loop", replan_frames=10, max_replans=2),
 }
 
+# --grasp-stack's choices -> LoopConfig.grasp_stack
+GRASP_STACK = {"off": False, "all": True, "two_gripper": "two_gripper"}
+
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(prog="python -m experiments.evaluate", description=__doc__,
@@ -66,9 +69,11 @@ def parse_args(argv=None):
     p.add_argument("--seed", type=int, default=1234)
     p.add_argument("--resolution", type=int, default=2000)
     p.add_argument("--no-ablations", action="store_true")
-    p.add_argument("--grasp-stack", action="store_true",
-                   help="grippers pinch the whole cloth stack at each contact "
-                        "(LoopConfig.grasp_stack; off by default)")
+    p.add_argument("--grasp-stack", nargs="?", const="all", default=None,
+                   choices=tuple(GRASP_STACK),
+                   help="where grippers pinch the whole cloth stack at each contact "
+                        "(LoopConfig.grasp_stack): off, all stages (the flag alone) or "
+                        "two_gripper (the bottom-up stages); default: LoopConfig's")
     p.add_argument("--contact-primary-motion", type=float, default=None,
                    help="at least one contact among the points the plan moves at least this "
                         "fraction of the most (LoopConfig.contact_primary_motion; 0: off; "
@@ -90,7 +95,9 @@ def parse_args(argv=None):
 
 def loop_switches(args) -> dict:
     """LoopConfig fields set from the command line (the rest stay LoopConfig's defaults)."""
-    out = {"grasp_stack": args.grasp_stack}
+    out = {}
+    if args.grasp_stack is not None:
+        out["grasp_stack"] = GRASP_STACK[args.grasp_stack]
     if args.contact_primary_motion is not None:
         out["contact_primary_motion"] = args.contact_primary_motion
     return out

@@ -110,3 +110,14 @@ def test_padded_batches_fill_the_last_batch_and_score_only_real_rows():
     auto = argparse.Namespace(batch=4, pad_batches="auto")
     import jax
     assert evaluate.padded(auto) == (jax.default_backend() != "cpu")
+
+
+def test_grasp_stack_flag_maps_to_the_loop_config():
+    def switches(*flag):
+        return evaluate.loop_switches(evaluate.parse_args(["--out", "/tmp/unused", *flag]))
+    assert "grasp_stack" not in switches()  # LoopConfig's default stands
+    assert switches("--grasp-stack")["grasp_stack"] is True
+    assert switches("--grasp-stack", "off")["grasp_stack"] is False
+    assert switches("--grasp-stack", "two_gripper")["grasp_stack"] == "two_gripper"
+    with pytest.raises(SystemExit):
+        switches("--grasp-stack", "sometimes")
