@@ -46,7 +46,7 @@ ABLATIONS = {
 }
 
 # --grasp-stack's choices -> LoopConfig.grasp_stack
-GRASP_STACK = {"off": False, "all": True, "two_gripper": "two_gripper"}
+GRASP_STACK = {"off": False, "all": True, "bottom_up": "bottom_up"}
 
 
 def parse_args(argv=None):
@@ -73,7 +73,7 @@ def parse_args(argv=None):
                    choices=tuple(GRASP_STACK),
                    help="where grippers pinch the whole cloth stack at each contact "
                         "(LoopConfig.grasp_stack): off, all stages (the flag alone) or "
-                        "two_gripper (the bottom-up stages); default: LoopConfig's")
+                        "bottom_up (the bottom-up stages alone); default: LoopConfig's")
     p.add_argument("--contact-primary-motion", type=float, default=None,
                    help="at least one contact among the points the plan moves at least this "
                         "fraction of the most (LoopConfig.contact_primary_motion; 0: off; "

@@ -86,22 +86,23 @@ def test_batch_equals_single(planner, garments, stages, batch_run):
     np.testing.assert_allclose(pad["final"][0, :v], alone["final"][0, :v], atol=2e-4)
 
 
-def test_grasp_stack_two_gripper_pinches_only_two_gripper_stages(planner, garments, stages):
-    """grasp_stack="two_gripper" folds a two-gripper stage as grasp_stack=True does and a
-    one-gripper stage (same embedding) as grasp_stack=False does."""
-    side = episode.StagePlan(["short-sleeve/left"], stages.embeddings, (1,), [1.0])
+def test_grasp_stack_bottom_up_pinches_only_bottom_up_stages(planner, garments, stages):
+    """grasp_stack="bottom_up" folds a bottom-up stage as grasp_stack=True does and a side
+    fold (same embedding and grippers) as grasp_stack=False does."""
+    side = episode.StagePlan(["short-sleeve/left"], stages.embeddings, stages.grippers, [1.0])
+    assert stages.lower_half == (True,) and side.lower_half == (False,)
     finals = {}
-    runs = [("two", stages, True), ("two", stages, "two_gripper"), ("one", side, False),
-            ("one", side, True), ("one", side, "two_gripper")]
+    runs = [("bottom", stages, True), ("bottom", stages, "bottom_up"), ("side", side, False),
+            ("side", side, True), ("side", side, "bottom_up")]
     for name, plan, stack in runs:
         finals[name, stack] = episode.run_closed_loop(
             planner, garments[:1], plan, seed=0, config=LOOP.replace(grasp_stack=stack))["final"][0]
     v = garments[0].num_vertices
     assert all(np.all(np.isfinite(f[:v])) for f in finals.values())
-    np.testing.assert_array_equal(finals["two", "two_gripper"], finals["two", True])
-    np.testing.assert_array_equal(finals["one", "two_gripper"], finals["one", False])
+    np.testing.assert_array_equal(finals["bottom", "bottom_up"], finals["bottom", True])
+    np.testing.assert_array_equal(finals["side", "bottom_up"], finals["side", False])
     # The pinch changes the fold, so the equalities above say something.
-    assert np.abs(finals["one", True] - finals["one", False]).max() > 1e-4
+    assert np.abs(finals["side", True] - finals["side", False]).max() > 1e-4
     with pytest.raises(ValueError, match="grasp_stack"):
         LOOP.replace(grasp_stack="all").validate()
 

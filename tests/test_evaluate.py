@@ -118,6 +118,6 @@ def test_grasp_stack_flag_maps_to_the_loop_config():
     assert "grasp_stack" not in switches()  # LoopConfig's default stands
     assert switches("--grasp-stack")["grasp_stack"] is True
     assert switches("--grasp-stack", "off")["grasp_stack"] is False
-    assert switches("--grasp-stack", "two_gripper")["grasp_stack"] == "two_gripper"
+    assert switches("--grasp-stack", "bottom_up")["grasp_stack"] == "bottom_up"
     with pytest.raises(SystemExit):
         switches("--grasp-stack", "sometimes")

@@ -73,8 +73,10 @@ class LoopConfig:
       grasps do; off (the default): at the observed point itself. Session 9 measured it
       on the shipped models (16 garments per cell): pants held-out 0.62 -> 0.75, but the
       mean over the 8 cells of 4 categories x held-out / zero-shot fell 0.88 -> 0.85.
-      "two_gripper": only in the two-gripper (bottom-up) stages, where the oracle pinches
-      the stack; the one-gripper side folds grasp the observed point.
+      "bottom_up": only in the bottom-up stages (those whose first grasp is restricted to
+      the lower half), where the oracle's grasps go through all layers; the side folds
+      grasp the observed point (every shipped stage uses two grippers, so the stage's
+      kind, not its gripper count, decides).
     contact_primary_motion: at least one contact of a stage's grasp among the points its
       plan moves at least this fraction of the most (`SelectionConfig.primary_min_motion`;
       0 turns it off). Session 10 found the shipped contact model grasping a long
@@ -112,8 +114,8 @@ class LoopConfig:
             raise ValueError("LoopConfig.arm_splits and camera_tile must be >= 1")
         if not 1 <= self.replan_frames <= 20:
             raise ValueError(f"replan_frames must be in 1..20, got {self.replan_frames}")
-        if self.grasp_stack not in (False, True, "two_gripper"):
-            raise ValueError(f"LoopConfig.grasp_stack must be False, True or 'two_gripper', "
+        if self.grasp_stack not in (False, True, "bottom_up"):
+            raise ValueError(f"LoopConfig.grasp_stack must be False, True or 'bottom_up', "
                              f"got {self.grasp_stack!r}")
         if not 0.0 <= self.contact_primary_motion < 1.0:
             raise ValueError(f"contact_primary_motion must be in [0, 1), got {self.contact_primary_motion}")
@@ -241,8 +243,7 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
     frames_all, contacts_all, valid_all, used_all, plans_all = [], [], [], [], []
     for s, num_grippers in enumerate(stage_grippers):
         lower_half = bool(stage_lower_half[s])
-        stack_grasp = bool(config.grasp_stack) and (
-            config.grasp_stack != "two_gripper" or num_grippers == 2)
+        stack_grasp = bool(config.grasp_stack) and (config.grasp_stack != "bottom_up" or lower_half)
         emb = stage_embeddings[s]
         key, k_stage = jax.random.split(key)
 
