@@ -234,6 +234,30 @@ def test_recorded_plan_is_the_planners(perfect, garments, separated_start):
             np.testing.assert_allclose(res.plan[b, j] - obs, want, atol=2e-4)
 
 
+def test_finish_plan_carries_the_last_plan_to_its_end(planner, garments, stages):
+    """Two plans of k = 3 frames. The moving planner's path from an observation is
+    (0, 0.2 u, 0.1 sin(pi u)) times the cloud's radius at frame f = 20 u. The second plan
+    keeps the held grasp and follows its path exactly (the contact direction turns only
+    the first), so with finish_plan the held points end that plan at its frame 20 rather
+    than its frame k: their displacement differs by the path from u = k / 20 to 1."""
+    k = LOOP.replan_frames
+    runs = {f: episode.run_closed_loop(planner, garments[:1], stages, seed=0,
+                                       config=LOOP.replace(finish_plan=f)) for f in (False, True)}
+    fr = {f: r["frames"][0] for f, r in runs.items()}
+    np.testing.assert_array_equal(fr[True][:k], fr[False][:k])  # the first plan alike
+    ids = runs[False]["point_ids"][0]
+    obs = fr[False][k - 1][ids]  # what the second plan observes
+    scale = np.max(np.linalg.norm(obs - obs.mean(0), axis=-1))
+    path = lambda u: scale * np.array([0.0, 0.2 * u, 0.1 * np.sin(np.pi * u)])
+    tr = runs[False]["trace"]
+    held = tr.contacts[0, 0, 1][tr.contact_valid[0, 0, 1]]
+    assert len(held) > 0
+    for c in held:
+        v = ids[np.argmin(np.linalg.norm(obs - c, axis=-1))]
+        gained = fr[True][2 * k - 1, v] - fr[False][2 * k - 1, v]
+        np.testing.assert_allclose(gained, path(1.0) - path(k / 20), atol=2e-4)
+
+
 def test_execute_stages_rejects_bad_input(planner, garments, stages, perfect):
     oracle, _ = perfect
     with pytest.raises(ValueError, match="vertices"):

@@ -37,6 +37,7 @@ from typing import Any, Sequence
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from mfjax import sim
@@ -83,6 +84,12 @@ class LoopConfig:
       sleeve's shoulder (on the fold line, so nothing folded) instead of its cuff; with
       0.5, long-sleeve success went 0.75 -> 0.81 held-out and 0.88 -> 0.94 zero-shot,
       the other six cells unchanged (16 garments per cell, CPU).
+    finish_plan: mode "full" only: the stage's last plan (the max_replans-th) is executed
+      to its end (its M frames resampled to replan_frames) instead of its first
+      replan_frames frames. Re-planning from the state k frames on, each plan covers
+      k / M of what is left, so R plans leave (1 - k / M)^R of a stage's motion undone
+      (6 % for 4 plans of 10 of 20 frames), and a stage that runs to the cap (nearly all
+      do) ends short of its plan.
     record_plans: keep each stage's first plan (the CVAE's trajectory from the stage's
       first observation) in `LoopTrace.plans` (off by default: the trace stays small and
       the default loop compiles as before).
@@ -102,6 +109,7 @@ class LoopConfig:
     record_plans: bool = struct.field(pytree_node=False, default=False)
     grasp_stack: bool | str = struct.field(pytree_node=False, default=False)
     contact_primary_motion: float = struct.field(pytree_node=False, default=0.5)
+    finish_plan: bool = struct.field(pytree_node=False, default=False)
 
     def validate(self) -> "LoopConfig":
         if self.mode not in MODES:
@@ -282,6 +290,14 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
                 goal = traj[horizon]
                 if horizon < k:  # next-step: hold the one-frame goal for k frames
                     seg = jnp.concatenate([seg, jnp.repeat(seg[-1:], k - horizon, axis=0)])
+                last_frame = traj.shape[0] - 1
+                if config.finish_plan and config.mode == "full" and k < last_frame:
+                    # Executing k of every plan's frames leaves (1 - k / M)^R of the motion
+                    # undone after R plans; the cap's last plan runs to its end instead.
+                    end = np.round(np.linspace(0, last_frame, k + 1)[1:]).astype(np.int32)
+                    last = r == config.max_replans - 1
+                    seg = jnp.where(last, traj[end], seg)
+                    goal = jnp.where(last, traj[last_frame], goal)
             motion = jnp.max(jnp.linalg.norm(traj[-1] - traj[0], axis=-1))
             now_done = done | ((r > 0) & (motion < config.done_motion))
             # Grasp: a new one at the stage's first plan; afterwards keep the held points.
