@@ -86,10 +86,12 @@ class LoopConfig:
       the other six cells unchanged (16 garments per cell, CPU).
     finish_plan: mode "full" only: the stage's last plan (the max_replans-th) is executed
       to its end (its M frames resampled to replan_frames) instead of its first
-      replan_frames frames. Re-planning from the state k frames on, each plan covers
-      k / M of what is left, so R plans leave (1 - k / M)^R of a stage's motion undone
-      (6 % for 4 plans of 10 of 20 frames), and a stage that runs to the cap (nearly all
-      do) ends short of its plan.
+      replan_frames frames. Were each plan to spread what is left of a stage over its M
+      frames, R plans of k frames would leave (1 - k / M)^R of it undone (6 % at the
+      defaults), and nearly every stage runs to the cap; but the CVAE is trained from
+      random start frames too (`TrainConfig.max_start_frame`), and session 16 measured
+      this no better (pants 0.84 -> 0.81, long-sleeve 0.91 -> 0.78 held-out, 32
+      garments per cell, CPU), so it is off.
     record_plans: keep each stage's first plan (the CVAE's trajectory from the stage's
       first observation) in `LoopTrace.plans` (off by default: the trace stays small and
       the default loop compiles as before).
@@ -292,8 +294,7 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
                     seg = jnp.concatenate([seg, jnp.repeat(seg[-1:], k - horizon, axis=0)])
                 last_frame = traj.shape[0] - 1
                 if config.finish_plan and config.mode == "full" and k < last_frame:
-                    # Executing k of every plan's frames leaves (1 - k / M)^R of the motion
-                    # undone after R plans; the cap's last plan runs to its end instead.
+                    # The cap's last plan runs to its end, not to its frame k.
                     end = np.round(np.linspace(0, last_frame, k + 1)[1:]).astype(np.int32)
                     last = r == config.max_replans - 1
                     seg = jnp.where(last, traj[end], seg)
