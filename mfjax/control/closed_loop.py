@@ -74,8 +74,10 @@ class LoopConfig:
       grasps do; off (the default): at the observed point itself. Session 9 measured it
       on the shipped models (16 garments per cell): pants held-out 0.62 -> 0.75, but the
       mean over the 8 cells of 4 categories x held-out / zero-shot fell 0.88 -> 0.85.
-      "bottom_up": only in the bottom-up stages (those whose first grasp is restricted to
-      the lower half), where the oracle's grasps go through all layers; the side folds
+      "bottom_up": only in the bottom-up stages (those `fold_closed_loop`'s
+      `stage_lower_half` flags, as `StagePlan.lower_half` does: their first grasp is
+      restricted to the lower half), where the oracle's grasps go through all layers; the
+      side folds
       grasp the observed point (every shipped stage uses two grippers, so the stage's
       kind, not its gripper count, decides).
     contact_primary_motion: at least one contact of a stage's grasp among the points its
