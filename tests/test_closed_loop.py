@@ -86,14 +86,15 @@ def test_batch_equals_single(planner, garments, stages, batch_run):
     np.testing.assert_allclose(pad["final"][0, :v], alone["final"][0, :v], atol=2e-4)
 
 
-def test_grasp_stack_bottom_up_pinches_only_bottom_up_stages(planner, garments, stages):
+def test_grasp_stack_bottom_up_pinches_only_bottom_up_stages(planner, garments, stages,
+                                                             batch_run):
     """grasp_stack="bottom_up" folds a bottom-up stage as grasp_stack=True does and a side
     fold (same embedding and grippers) as grasp_stack=False does."""
     side = episode.StagePlan(["short-sleeve/left"], stages.embeddings, stages.grippers, [1.0])
     assert stages.lower_half == (True,) and side.lower_half == (False,)
     finals = {}
     runs = [("bottom", stages, True), ("bottom", stages, "bottom_up"), ("side", side, False),
-            ("side", side, True), ("side", side, "bottom_up")]
+            ("side", side, "bottom_up")]
     for name, plan, stack in runs:
         finals[name, stack] = episode.run_closed_loop(
             planner, garments[:1], plan, seed=0, config=LOOP.replace(grasp_stack=stack))["final"][0]
@@ -101,8 +102,9 @@ def test_grasp_stack_bottom_up_pinches_only_bottom_up_stages(planner, garments, 
     assert all(np.all(np.isfinite(f[:v])) for f in finals.values())
     np.testing.assert_array_equal(finals["bottom", "bottom_up"], finals["bottom", True])
     np.testing.assert_array_equal(finals["side", "bottom_up"], finals["side", False])
-    # The pinch changes the fold, so the equalities above say something.
-    assert np.abs(finals["side", True] - finals["side", False]).max() > 1e-4
+    # The pinch changes the fold (batch_run: the bottom-up stage unpinched; garment 0
+    # folds as alone within 2e-4), so the equalities above say something.
+    assert np.abs(finals["bottom", True][:v] - batch_run["final"][0, :v]).max() > 1e-2
     with pytest.raises(ValueError, match="grasp_stack"):
         LOOP.replace(grasp_stack="all").validate()
 
