@@ -6,7 +6,8 @@
 
 Writes DIR/fold.gif (the fold), DIR/final.png (the final state), DIR/metrics.json
 (rectangularity, area ratio, success with its thresholds, IoU with the heuristic oracle's
-final state, the matched task ids) and DIR/config.json.
+final state, the matched task ids, `seconds_closed_loop`: the loop's wall time with its
+compilation, while the oracle runs beside it) and DIR/config.json.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import json
 import os
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 
 def parse_args(argv=None):
@@ -101,10 +103,14 @@ def main(argv=None) -> int:
             "max_replans": config.max_replans, "robot": config.robot,
             "observe": config.observe}}, f, indent=2)
     print(f"{garment.name}: {garment.num_vertices} vertices; stages {stages.task_ids}", flush=True)
-    t0 = time.time()
-    out = episode.run_closed_loop(planner, [garment], stages, seed=args.seed, config=config)
-    t_loop = time.time() - t0
-    oracle = episode.run_oracle([garment], stages.task_ids)
+    # The oracle (the IoU's reference) compiles and runs in a second thread beside the
+    # closed loop: XLA compiles on one core, so on a 2-core CPU this halves the wait.
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        oracle_run = pool.submit(episode.run_oracle, [garment], stages.task_ids)
+        t0 = time.time()
+        out = episode.run_closed_loop(planner, [garment], stages, seed=args.seed, config=config)
+        t_loop = time.time() - t0
+        oracle = oracle_run.result()
     result = episode.score(category, garment, out["final"][0], oracle["final"][0])
     oracle_score = episode.score(category, garment, oracle["final"][0])
     result.update(task_ids=stages.task_ids, match_scores=stages.scores, category=category,
