@@ -19,7 +19,8 @@ garment per category. `--stages-only` runs the oracle and Table V only.
 
 Writes DIR/tables.md, DIR/table1.csv, DIR/table2.csv, DIR/table3.csv, DIR/table4.csv,
 DIR/table5.csv, DIR/episodes.jsonl (one line per folded garment, with the area ratio
-after each of its stages and the plans each ran, and one per garment-stage of Table V) and DIR/final_states.png (contact sheet). Success thresholds
+after each of its stages and the plans each ran, and one per garment-stage of Table V)
+and DIR/final_states.png (contact sheet). Success thresholds
 (mfjax.metrics.SUCCESS_THRESHOLDS) are printed beside every success rate.
 """
 
@@ -268,18 +269,18 @@ def main(argv=None) -> int:
         for s, chunk, n_real in batches(garments, args):
             out = episode.run_closed_loop(planner, chunk, stages, seed=args.seed + s, config=config,
                                           round_to=round_to(args))
-            per_stage = out["frames"].shape[1] // len(stages.task_ids)
             for b, g in enumerate(chunk[:n_real]):
                 ref = None if oracle_finals is None else oracle_finals[g.name]
                 r = episode.score(category, g, out["final"][b], ref)
                 # Where a fold falls short: the area ratio after each stage (its settle
                 # included) and the plans each stage ran (max_replans: the cap).
-                stage_ends = out["frames"][b, per_stage - 1::per_stage, :g.num_vertices]
+                per = config.frames_per_stage
+                stage_ends = out["frames"][b, per - 1::per, :g.num_vertices]
                 r.update(garment=g.name, category=category, table=tag, instruction=instruction,
                          task_ids=stages.task_ids, seconds=round(time.time() - t_run, 2),
                          stage_area_ratio=[float(metrics.area_ratio(g.vertices, x))
                                            for x in stage_ends],
-                         stage_plans_used=[int(p) for p in out["trace"].plans_used[b]])
+                         plans_per_stage=out["trace"].plans_used[b].tolist())
                 arm = out["trace"].arm
                 if arm is not None:
                     r.update(arm_unreachable=int(arm.unreachable[b].sum()),

@@ -104,7 +104,7 @@ def main(argv=None) -> int:
             "observe": config.observe}}, f, indent=2)
     print(f"{garment.name}: {garment.num_vertices} vertices; stages {stages.task_ids}", flush=True)
     # The oracle (the IoU's reference) compiles and runs in a second thread beside the
-    # closed loop: XLA compiles on one core, so on a 2-core CPU this halves the wait.
+    # closed loop: XLA compiles on one core, so the two compilations overlap.
     with ThreadPoolExecutor(max_workers=1) as pool:
         oracle_run = pool.submit(episode.run_oracle, [garment], stages.task_ids)
         t0 = time.time()

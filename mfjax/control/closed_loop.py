@@ -77,9 +77,8 @@ class LoopConfig:
       "bottom_up": only in the bottom-up stages (those `fold_closed_loop`'s
       `stage_lower_half` flags, as `StagePlan.lower_half` does: their first grasp is
       restricted to the lower half), where the oracle's grasps go through all layers; the
-      side folds
-      grasp the observed point (every shipped stage uses two grippers, so the stage's
-      kind, not its gripper count, decides).
+      side folds grasp the observed point (every shipped stage uses two grippers, so the
+      stage's kind, not its gripper count, decides).
     contact_primary_motion: at least one contact of a stage's grasp among the points its
       plan moves at least this fraction of the most (`SelectionConfig.primary_min_motion`;
       0 turns it off). Session 10 found the shipped contact model grasping a long
@@ -255,7 +254,8 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
     frames_all, contacts_all, valid_all, used_all, plans_all = [], [], [], [], []
     for s, num_grippers in enumerate(stage_grippers):
         lower_half = bool(stage_lower_half[s])
-        stack_grasp = bool(config.grasp_stack) and (config.grasp_stack != "bottom_up" or lower_half)
+        stack_grasp = bool(config.grasp_stack) and (
+            config.grasp_stack != "bottom_up" or lower_half)
         emb = stage_embeddings[s]
         key, k_stage = jax.random.split(key)
 
