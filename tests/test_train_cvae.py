@@ -204,7 +204,9 @@ def test_sharded_training_equals_single_device(subset_root, tmp_path):
         np.savez({str(tmp_path / "sharded.npz")!r}, curve=curve, ndev=ndev,
                  **{{f"p{{i}}": x for i, x in enumerate(leaves)}})
     """)
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
+    # (appended: the test process's own XLA flags, tests/conftest.py, change rounding)
+    env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "")
+                                      + " --xla_force_host_platform_device_count=4").strip(),
                JAX_PLATFORMS="cpu")
     res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
                          env=env, timeout=600)

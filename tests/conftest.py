@@ -1,0 +1,37 @@
+"""Settings for the whole test session: compile faster, and compile each program once.
+
+Most of the suite's time is XLA compiling small programs on the CPU (one no-sleeve
+closed loop at 300 vertices: 19 s of XLA compilation and 8 s of tracing against about 8 s
+of running). Two settings cut it without changing what is computed:
+
+- LLVM's backend optimisation at level 0 (`--xla_backend_optimization_level=0`): the
+  generated CPU code is slower, which the suite's small garments barely notice (the one
+  long MJX rollout, in tests/test_robot.py, asks for level 2 through its jit's
+  `compiler_options`). XLA's own HLO passes still run. Rounding differs from level 2
+  (multiply-adds are not contracted into FMAs, for one): 0.1 % on the first loss
+  of a small training run. So a test that compares numbers with a subprocess passes these flags
+  on (XLA_FLAGS is appended to, not replaced), and a reference value the tests compare
+  with must hold under both levels (they do, with the shipped tolerances).
+- JAX's persistent compilation cache, one directory shared by the xdist workers: a
+  program that several test files compile (the same closed loop, the same oracle) is
+  compiled once. It lives in `.pytest_cache/`, so a second local run reuses it; a clean
+  clone (CI) starts empty. The cache is keyed by the program, JAX's version and the flags.
+
+`MFJAX_TEST_FAST_COMPILE=0` turns both off (for timing tests against a normal build).
+"""
+
+import os
+
+if os.environ.get("MFJAX_TEST_FAST_COMPILE", "1") != "0":
+    flag = "--xla_backend_optimization_level=0"
+    if flag not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + flag).strip()
+    _cache = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                          ".pytest_cache", "mfjax-xla")
+    os.makedirs(_cache, exist_ok=True)
+
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", _cache)
+    # Small programs compile in well under a second; caching them costs more than it saves.
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
