@@ -88,31 +88,51 @@ def plan_stage_inputs(model: sim.ClothModel, state: sim.ClothState, keypoints, c
     return StageInputs(gripper_pos=pos, gripper_on=on, grasp_vertex_ids=ids, plan=plan)
 
 
-def fold_stage(model: sim.ClothModel, state: sim.ClothState, keypoints, category: str,
-               side: str, timing: FoldTiming, self_collision: bool = True):
-    """Runs one heuristic fold stage for one garment: `plan_stage_inputs` (same
-    arguments), then the simulator rollout (`self_collision` static).
+def rollout_stage(model: sim.ClothModel, state: sim.ClothState, inputs: StageInputs,
+                  timing: FoldTiming, self_collision: bool = True):
+    """The rollout half of `fold_stage`: the simulator driven by a planned stage's controls
+    (one garment; `timing` and `self_collision` static). Nothing in it depends on the
+    category or the side, so one compiled program serves every stage.
 
     Returns:
       (new state, StageResult).
     """
     x0 = state.positions
-    inp = plan_stage_inputs(model, state, keypoints, category, side, timing)
-    pos, plan = inp.gripper_pos, inp.plan
-    controls = sim.Control(gripper_pos=pos, gripper_on=inp.gripper_on)
+    pos, plan = inputs.gripper_pos, inputs.plan
+    controls = sim.Control(gripper_pos=pos, gripper_on=inputs.gripper_on)
     state, frames = sim.rollout(model, state, controls, timing.steps_per_frame, self_collision)
     frames = jnp.concatenate([x0[None], frames], axis=0)
     k = timing.steps_per_frame
     paths = jnp.concatenate([plan.grasp_points[None], pos[k - 1::k]], axis=0)  # [F+1, 2, 3]
     return state, StageResult(frames=frames, grasp_paths=jnp.swapaxes(paths, 0, 1),
-                              grasp_vertex_ids=inp.grasp_vertex_ids, plan=plan)
+                              grasp_vertex_ids=inputs.grasp_vertex_ids, plan=plan)
+
+
+def fold_stage(model: sim.ClothModel, state: sim.ClothState, keypoints, category: str,
+               side: str, timing: FoldTiming, self_collision: bool = True):
+    """Runs one heuristic fold stage for one garment: `plan_stage_inputs` (same
+    arguments), then `rollout_stage` (`self_collision` static).
+
+    Returns:
+      (new state, StageResult).
+    """
+    inputs = plan_stage_inputs(model, state, keypoints, category, side, timing)
+    return rollout_stage(model, state, inputs, timing, self_collision)
+
+
+# The batched halves are compiled apart: the planning per (category, side), small; the
+# rollout once for every stage (a T-shirt's three stages compiled the fused stage three
+# times, 12-14 s each on the 2-core CPU).
+@functools.lru_cache(maxsize=None)
+def _batched_plan(category: str, side: str, timing: FoldTiming):
+    return jax.jit(jax.vmap(functools.partial(plan_stage_inputs, category=category, side=side,
+                                              timing=timing)))
 
 
 @functools.lru_cache(maxsize=None)
-def _batched_stage(category: str, side: str, timing: FoldTiming, self_collision: bool):
-    f = functools.partial(fold_stage, category=category, side=side, timing=timing,
-                          self_collision=self_collision)
-    return jax.jit(jax.vmap(f))
+def _batched_rollout(timing: FoldTiming, self_collision: bool):
+    return jax.jit(jax.vmap(functools.partial(rollout_stage, timing=timing,
+                                              self_collision=self_collision)))
 
 
 def keypoint_arrays(garments) -> dict[str, jnp.ndarray]:
@@ -132,9 +152,10 @@ def fold_stage_batch(model, state, keypoints, category: str, side: str,
 
     Returns (state, StageResult batched, model with the capacities finally used).
     """
+    inputs = _batched_plan(category, side, timing)(model, state, keypoints)
     for attempt in range(max_retries + 1):
-        fn = _batched_stage(category, side, timing, self_collision)
-        new_state, result = fn(model, state, keypoints)
+        # (a reallocation changes only the collision capacities: the plan stays valid)
+        new_state, result = _batched_rollout(timing, self_collision)(model, state, inputs)
         before = np.asarray(state.error_bits) & sim.OVERFLOW_BITS
         now = np.asarray(new_state.error_bits) & sim.OVERFLOW_BITS
         if not np.any(now & ~before):
