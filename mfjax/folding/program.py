@@ -1,9 +1,10 @@
 """Fold programs: run a garment's fold stages in the simulator and record trajectories.
 
-`fold_stage` is pure (one garment; `jit(vmap(...))` it over a batch, see
-`fold_stage_batch`). `fold_sequence_host` is the host driver the dataset generator and
-the oracle baseline use: it folds a padded batch stage by stage and, when a collision
-buffer overflows, reallocates the capacities and redoes the stage (never truncates).
+`fold_stage` is pure (one garment): `plan_stage_inputs`, then `rollout_stage`.
+`fold_stage_batch` jit-vmaps the two halves apart (the rollout is one program for every
+stage). `fold_sequence_host` is the host driver the oracle baseline uses: it folds a
+padded batch stage by stage and, when a collision buffer overflows, reallocates the
+capacities and redoes the stage (never truncates).
 """
 
 from __future__ import annotations
