@@ -26,12 +26,15 @@ if os.environ.get("MFJAX_TEST_FAST_COMPILE", "1") != "0":
     flag = "--xla_backend_optimization_level=0"
     if flag not in os.environ.get("XLA_FLAGS", ""):
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + flag).strip()
-    _cache = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
-                          ".pytest_cache", "mfjax-xla")
-    os.makedirs(_cache, exist_ok=True)
-
     import jax
 
-    jax.config.update("jax_compilation_cache_dir", _cache)
-    # Small programs compile in well under a second; caching them costs more than it saves.
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    _cache = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                          ".pytest_cache", "mfjax-xla")
+    try:
+        os.makedirs(_cache, exist_ok=True)
+    except OSError:  # a read-only checkout: compile without the cache
+        _cache = None
+    if _cache is not None:
+        jax.config.update("jax_compilation_cache_dir", _cache)
+        # Small programs compile in well under a second; caching them costs more than it saves.
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
