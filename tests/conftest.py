@@ -2,16 +2,16 @@
 
 Most of the suite's time is XLA compiling small programs on the CPU (one no-sleeve
 closed loop at 300 vertices: 19 s of XLA compilation and 8 s of tracing against about 8 s
-of running). Two settings cut it without changing what is computed:
+of running). Two settings cut it; the programs stay the same, their rounding not quite:
 
 - LLVM's backend optimisation at level 0 (`--xla_backend_optimization_level=0`): the
   generated CPU code is slower, which the suite's small garments barely notice (the one
   long MJX rollout, in tests/test_robot.py, asks for level 2 through its jit's
   `compiler_options`). XLA's own HLO passes still run. Rounding differs from level 2
-  (multiply-adds are not contracted into FMAs, for one): 0.1 % on the first loss
-  of a small training run. So a test that compares numbers with a subprocess passes these flags
-  on (XLA_FLAGS is appended to, not replaced), and a reference value the tests compare
-  with must hold under both levels (they do, with the shipped tolerances).
+  (multiply-adds are not contracted into FMAs, for one): 0.1 % on the first loss of a
+  small training run. So a test that compares numbers with a subprocess passes these
+  flags on (XLA_FLAGS is appended to, not replaced), and a reference value the tests
+  compare with must hold under both levels (they do, with the shipped tolerances).
 - JAX's persistent compilation cache, one directory shared by the xdist workers: a
   program that several test files compile (the same closed loop, the same oracle) is
   compiled once. It lives in `.pytest_cache/`, so a second local run reuses it; a clean

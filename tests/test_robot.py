@@ -227,7 +227,8 @@ def test_mjx_servo_tracks_plan(arm, mount):
     ramp = jnp.minimum(jnp.linspace(0.0, 2.0, 12), 1.0)  # 6 waypoints of ramp, then hold
     q_path = q0 + ramp[:, None] * jnp.asarray([0.3, 0.2, -0.2, 0.0, 0.2, 0.0])
     d0 = robot.init_data(arm, q0)
-    run = jax.jit(lambda d, qp: robot.track_joint_path(arm, mount, d, qp, 25), compiler_options=_RUN_FAST)
+    run = jax.jit(lambda d, qp: robot.track_joint_path(arm, mount, d, qp, 25),
+                  compiler_options=_RUN_FAST)
     d, q, tip = run(d0, q_path)
     # 25 steps of 2 ms per waypoint. A PD servo lags a ramp of speed v by about
     # (kv + damping) / kp * v = 110 / 2000 * 1.1 rad/s = 0.06 rad, then settles.
