@@ -18,7 +18,9 @@ which may lie on the top layer alone or on the bottom one), and it moves so that
 held point follows its plan.
 
 Everything is one pure function of one garment (`fold_closed_loop`); `jit` it, and `vmap`
-it over garments for an evaluation. The ablations of the paper's Table III are switches
+it over garments for an evaluation. Consecutive stages of one gripper count are one
+`lax.scan` over stages (a stage's kind is a traced flag), so a three-stage fold traces and
+compiles its stage body (CVAE, contact ensemble, simulator) once, not three times. The ablations of the paper's Table III are switches
 of `LoopConfig` (all static).
 
 Hardware switches (`LoopConfig.robot`, `.observe`): with `robot="arm"` two xArm6 arms
@@ -33,6 +35,7 @@ held grasp is the observed point nearest its gripper.
 
 from __future__ import annotations
 
+import functools
 from typing import Any, Sequence
 
 import jax
@@ -240,23 +243,29 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
         from mfjax import robot
         if arm_setup is None:
             raise ValueError('fold_closed_loop: robot="arm" needs arm_setup (robot.make_arm_setup)')
-        q_arm = arm_setup.q_park
-        arm_stages = []
     if camera_mode:
         from mfjax import perception
         if camera is None:
             raise ValueError('fold_closed_loop: observe="camera" needs a camera (perception.d435())')
-        cam_stages = []
     k, spf = config.replan_frames, config.steps_per_frame
     horizon = 1 if config.mode == "next_step" else k
     if stage_lower_half is None:
         stage_lower_half = tuple(g == 2 for g in stage_grippers)
-    frames_all, contacts_all, valid_all, used_all, plans_all = [], [], [], [], []
-    for s, num_grippers in enumerate(stage_grippers):
-        lower_half = bool(stage_lower_half[s])
-        stack_grasp = bool(config.grasp_stack) and (
-            config.grasp_stack != "bottom_up" or lower_half)
-        emb = stage_embeddings[s]
+    if not len(stage_grippers):
+        raise ValueError("fold_closed_loop: no stages")
+    if len(stage_lower_half) != len(stage_grippers):
+        raise ValueError(f"fold_closed_loop: {len(stage_grippers)} stage gripper counts but "
+                         f"{len(stage_lower_half)} stage_lower_half flags")
+    lower_flags = [bool(f) for f in stage_lower_half]
+    stack_flags = [bool(config.grasp_stack) and (config.grasp_stack != "bottom_up" or f)
+                   for f in lower_flags]
+
+    def run_stage(num_grippers, carry, stage_in):
+        """One stage (plans, then release and settle). The stage's kind (`lower_half`,
+        `stack_grasp`) is a traced flag, so consecutive stages of one gripper count are
+        one `scan` and compile once, not once per stage."""
+        state, key, q_arm = carry
+        emb, lower_half, stack_grasp = stage_in
         key, k_stage = jax.random.split(key)
 
         def one_plan(carry, r):
@@ -304,10 +313,8 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
             motion = jnp.max(jnp.linalg.norm(traj[-1] - traj[0], axis=-1))
             now_done = done | ((r > 0) & (motion < config.done_motion))
             # Grasp: a new one at the stage's first plan; afterwards keep the held points.
-            if lower_half:
-                region = contact_sel.lower_half_mask(pts)
-            else:
-                region = jnp.ones(pts.shape[0], bool)
+            region = contact_sel.lower_half_mask(pts) | ~lower_half
+
             def choose(_):
                 if config.mode == "no_contact":
                     return contact_sel.select_without_model(pts, goal, k_cont, num_grippers,
@@ -350,11 +357,14 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
             blend = (jnp.arange(1, k + 1, dtype=jnp.float32) / k)[None, :, None]
             way = path + blend * (d_end - disp)[:, None, :]
             active = valid & ~now_done
-            grip0 = pinch_points(pts, p0) if stack_grasp else p0
+            if config.grasp_stack:
+                grip0 = jnp.where(stack_grasp, pinch_points(pts, p0), p0)
+            else:
+                grip0 = p0
             start = jnp.where((r == 0)[None, None] | ~st.gripper_on[:, None], grip0, st.gripper_pos)
-            if stack_grasp:
+            if config.grasp_stack:
                 # The gripper keeps its offset from the held point: the point follows its plan.
-                way = way + (start - p0)[:, None, :]
+                way = jnp.where(stack_grasp, way + (start - p0)[:, None, :], way)
             way = jnp.where(active[:, None, None], way, start[:, None, :])
             if arm_mode:
                 # The arms execute the waypoints; the grippers go where the fingertips are.
@@ -373,9 +383,10 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
                 k_stage, {"q": q_arm} if arm_mode else {})
         (state, _, _, _, first_plan, _, ext), (fr, cpos, cval, active, ext_out) = jax.lax.scan(
             one_plan, init, jnp.arange(config.max_replans))
-        plans_all.append(first_plan)
+        out = dict(contacts=cpos, valid=cval, used=jnp.sum(active.astype(jnp.int32)),
+                   plan=first_plan if config.record_plans else None)
         if camera_mode:
-            cam_stages.append(ext_out)
+            out["camera"] = ext_out
         if arm_mode:
             # Release; the fingertips rise while the cloth settles.
             flat = lambda a: a.reshape((-1,) + a.shape[2:])
@@ -389,11 +400,11 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
                 fr = jnp.concatenate([fr, settle], axis=0)
                 rec = [jnp.concatenate([a, b], axis=0) for a, b in zip(rec, rec_settle)]
             stats = ext_out["stats"]
-            arm_stages.append(dict(
+            out["arm"] = dict(
                 q=rec[0], gripper_pos=rec[1], gripper_on=rec[2], perm=ext_out["perm"][0],
                 grasp_ok=ext_out["ok"][0], grasp_skipped=ext_out["skipped"][0],
                 unreachable=jnp.sum(stats.unreachable), colliding=jnp.sum(stats.colliding),
-                speed_limited=jnp.sum(stats.speed_limited), max_error=jnp.max(stats.max_error)))
+                speed_limited=jnp.sum(stats.speed_limited), max_error=jnp.max(stats.max_error))
         else:
             # Release and settle.
             off = sim.Control(
@@ -404,24 +415,38 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
                 fr = jnp.concatenate([fr.reshape((-1,) + fr.shape[2:]), settle], axis=0)
             else:
                 fr = fr.reshape((-1,) + fr.shape[2:])
-        frames_all.append(fr)
-        contacts_all.append(cpos)
-        valid_all.append(cval)
-        used_all.append(jnp.sum(active.astype(jnp.int32)))
+        out["frames"] = fr
+        return (state, key, q_arm), out
+
+    # Consecutive stages with one gripper count run as one scan over stages (their
+    # contact selection's static shapes differ between counts).
+    runs, s0 = [], 0
+    for s in range(1, len(stage_grippers) + 1):
+        if s == len(stage_grippers) or stage_grippers[s] != stage_grippers[s0]:
+            runs.append((s0, s))
+            s0 = s
+    carry = (state, key, arm_setup.q_park if arm_mode else jnp.zeros(()))
+    outs = []
+    for a, b in runs:
+        xs = (stage_embeddings[a:b], jnp.asarray(lower_flags[a:b]), jnp.asarray(stack_flags[a:b]))
+        carry, out = jax.lax.scan(functools.partial(run_stage, int(stage_grippers[a])), carry, xs)
+        outs.append(out)
+    state = carry[0]
+    cat = lambda *a: jnp.concatenate(a, axis=0)
+    out = jax.tree.map(cat, *outs) if len(outs) > 1 else outs[0]
+    per_stage_frames = lambda a: a.reshape((-1,) + a.shape[2:])  # [S, F, ...] -> [S*F, ...]
     arm_trace = cam_trace = None
     if arm_mode:
         per_frame = ("q", "gripper_pos", "gripper_on")
         arm_trace = robot.ArmTrace(**{
-            name: (jnp.concatenate if name in per_frame else jnp.stack)(
-                [a[name] for a in arm_stages], axis=0) for name in arm_stages[0]})
+            name: per_stage_frames(v) if name in per_frame else v
+            for name, v in out["arm"].items()})
     if camera_mode:
-        cam_trace = perception.CameraTrace(
-            points=jnp.stack([c["points"] for c in cam_stages]),
-            count=jnp.stack([c["count"] for c in cam_stages]),
-            overflow=jnp.any(jnp.stack([c["overflow"] for c in cam_stages])))
-    trace = LoopTrace(frames=jnp.concatenate(frames_all, axis=0),
-                      contacts=jnp.stack(contacts_all), contact_valid=jnp.stack(valid_all),
-                      plans_used=jnp.stack(used_all), error_bits=state.error_bits,
-                      arm=arm_trace, camera=cam_trace,
-                      plans=jnp.stack(plans_all) if config.record_plans else None)
+        cam = out["camera"]
+        cam_trace = perception.CameraTrace(points=cam["points"], count=cam["count"],
+                                           overflow=jnp.any(cam["overflow"]))
+    trace = LoopTrace(frames=per_stage_frames(out["frames"]),
+                      contacts=out["contacts"], contact_valid=out["valid"],
+                      plans_used=out["used"], error_bits=state.error_bits,
+                      arm=arm_trace, camera=cam_trace, plans=out["plan"])
     return state, trace
