@@ -124,9 +124,9 @@ def test_batch_does_not_mix_garments(planner, garments, stages, arm_run):
     ids = np.stack([episode.observation_ids(g.num_vertices, N, i) for i, g in enumerate(garments)])[::-1]
     keys = jnp.stack([jax.random.fold_in(jax.random.PRNGKey(0), i) for i in range(2)])[::-1]
     config, mounts, q_park, camera = episode.hardware_inputs(garments[::-1], ARM)
-    fn = episode._hardware_loop_fn((2,), (True,), config)
+    fn = episode._hardware_loop_fn((2,), config)
     final, trace = fn(planner, model, state, jnp.asarray(ids), jnp.asarray(stages.embeddings),
-                      keys, mounts, q_park, camera)
+                      jnp.asarray([True]), keys, mounts, q_park, camera)
     for b, g in enumerate(garments):
         v = g.num_vertices
         np.testing.assert_allclose(np.asarray(final.positions)[1 - b, :v], arm_run["final"][b, :v],

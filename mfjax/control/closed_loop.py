@@ -229,9 +229,9 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
       stage_grippers: static tuple of S gripper counts (1 or 2).
       key: PRNG key.
       config: LoopConfig (static).
-      stage_lower_half: static tuple of S flags: restrict the stage's first grasp to the
-        lower half of the garment (MetaFold's rule for bottom-up folds). Default: the
-        two-gripper stages.
+      stage_lower_half: S flags (a tuple, or a bool array [S] that may be traced):
+        restrict the stage's first grasp to the lower half of the garment (MetaFold's
+        rule for bottom-up folds). Default: the two-gripper stages.
       arm_setup: `robot.ArmSetup` of this garment (robot="arm"; gripper g = arm g).
       camera: `perception.Camera` (observe="camera"; point_ids then only sets N).
     Returns:
@@ -253,12 +253,14 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
         stage_lower_half = tuple(g == 2 for g in stage_grippers)
     if not len(stage_grippers):
         raise ValueError("fold_closed_loop: no stages")
-    if len(stage_lower_half) != len(stage_grippers):
+    lower_flags = jnp.asarray(stage_lower_half, bool)
+    if lower_flags.shape != (len(stage_grippers),):
         raise ValueError(f"fold_closed_loop: {len(stage_grippers)} stage gripper counts but "
-                         f"{len(stage_lower_half)} stage_lower_half flags")
-    lower_flags = [bool(f) for f in stage_lower_half]
-    stack_flags = [bool(config.grasp_stack) and (config.grasp_stack != "bottom_up" or f)
-                   for f in lower_flags]
+                         f"stage_lower_half of shape {lower_flags.shape}")
+    if config.grasp_stack == "bottom_up":
+        stack_flags = lower_flags
+    else:
+        stack_flags = jnp.full(lower_flags.shape, bool(config.grasp_stack))
 
     def run_stage(num_grippers, carry, stage_in):
         """One stage (plans, then release and settle). The stage's kind (`lower_half`,
@@ -428,7 +430,7 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
     carry = (state, key, arm_setup.q_park if arm_mode else jnp.zeros(()))
     outs = []
     for a, b in runs:
-        xs = (stage_embeddings[a:b], jnp.asarray(lower_flags[a:b]), jnp.asarray(stack_flags[a:b]))
+        xs = (stage_embeddings[a:b], lower_flags[a:b], stack_flags[a:b])
         carry, out = jax.lax.scan(functools.partial(run_stage, int(stage_grippers[a])), carry, xs)
         outs.append(out)
     state = carry[0]

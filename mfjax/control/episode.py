@@ -90,11 +90,14 @@ def observation_ids(num_vertices: int, num_points: int, seed: int) -> np.ndarray
 
 
 @functools.lru_cache(maxsize=None)
-def _loop_fn(stage_grippers: tuple[int, ...], lower_half: tuple[bool, ...], config: LoopConfig):
-    def one(planner, model, state, point_ids, emb, key):
+def _loop_fn(stage_grippers: tuple[int, ...], config: LoopConfig):
+    """The batched loop `fn(planner, model, state, point_ids, emb, lower_half, keys)`;
+    `lower_half` (bool [S]) is an argument, so stage plans that differ only in which
+    stages are bottom-up share one compilation."""
+    def one(planner, model, state, point_ids, emb, lower_half, key):
         return fold_closed_loop(planner, model, state, point_ids, emb, stage_grippers, key,
                                 config, lower_half)
-    return jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0, None, 0)))
+    return jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0, None, None, 0)))
 
 
 @functools.lru_cache(maxsize=None)
@@ -105,17 +108,17 @@ def default_arm():
 
 
 @functools.lru_cache(maxsize=None)
-def _hardware_loop_fn(stage_grippers: tuple[int, ...], lower_half: tuple[bool, ...],
-                      config: LoopConfig):
-    """`_loop_fn` with the arms (mounts, q_park batched) and/or the camera (shared)."""
-    def one(planner, model, state, point_ids, emb, key, mounts, q_park, camera):
+def _hardware_loop_fn(stage_grippers: tuple[int, ...], config: LoopConfig):
+    """`_loop_fn` with the arms (mounts, q_park batched) and/or the camera (shared):
+    `fn(planner, model, state, point_ids, emb, lower_half, keys, mounts, q_park, camera)`."""
+    def one(planner, model, state, point_ids, emb, lower_half, key, mounts, q_park, camera):
         setup = None
         if config.robot == "arm":
             from mfjax import robot
             setup = robot.ArmSetup(arm=default_arm(), mounts=mounts, q_park=q_park)
         return fold_closed_loop(planner, model, state, point_ids, emb, stage_grippers, key,
                                 config, lower_half, arm_setup=setup, camera=camera)
-    return jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0, None, 0, 0, 0, None)))
+    return jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0, None, None, 0, 0, 0, None)))
 
 
 def hardware_inputs(garments: Sequence, config: LoopConfig, mounts=None):
@@ -201,14 +204,16 @@ def run_closed_loop(planner: Planner, garments: Sequence, stages: StagePlan, see
     # Garment i's key depends on (seed, i) only, so a garment folds the same alone or in a batch.
     keys = jnp.stack([jax.random.fold_in(jax.random.PRNGKey(seed), i) for i in range(len(garments))])
     extra = {}
+    lower_half = jnp.asarray(stages.lower_half, bool)
     if config.robot == "floating" and config.observe == "vertices":
-        fn = _loop_fn(tuple(stages.grippers), stages.lower_half, config)
-        final, trace = fn(planner, model, state, jnp.asarray(ids), jnp.asarray(stages.embeddings), keys)
+        fn = _loop_fn(tuple(stages.grippers), config)
+        final, trace = fn(planner, model, state, jnp.asarray(ids), jnp.asarray(stages.embeddings),
+                          lower_half, keys)
     else:
         config, mounts, q_park, camera = hardware_inputs(garments, config, mounts)
-        fn = _hardware_loop_fn(tuple(stages.grippers), stages.lower_half, config)
+        fn = _hardware_loop_fn(tuple(stages.grippers), config)
         final, trace = fn(planner, model, state, jnp.asarray(ids), jnp.asarray(stages.embeddings),
-                          keys, mounts, q_park, camera)
+                          lower_half, keys, mounts, q_park, camera)
         if mounts is not None:
             extra["mounts"] = jax.tree.map(np.asarray, mounts)
     return {"final": np.asarray(final.positions), "counts": np.array([g.num_vertices for g in garments]),
