@@ -36,14 +36,19 @@ import time
 import numpy as np
 
 CATS = ("no-sleeve", "short-sleeve", "long-sleeve", "pants")
-# Table III rows: name -> LoopConfig overrides.
+# Table III rows: name -> LoopConfig overrides. MAIN (LoopConfig's default: re-plan every
+# 15 frames) is every other table's loop; the paper's own loop re-plans every 10 frames
+# ("Ours-10frames"). The ablations of the loop keep MAIN's segment length. max_replans is
+# `closed_loop.replans_for(replan_frames)` (stages of about 40 frames; a test checks it).
+MAIN = "Ours (re-plan every 15 frames)"
 ABLATIONS = {
-    "Ours (re-plan every 10 frames)": dict(mode="full", replan_frames=10, max_replans=4),
+    MAIN: dict(mode="full", replan_frames=15, max_replans=3),
+    "Ours-10frames (the paper's)": dict(mode="full", replan_frames=10, max_replans=4),
     "Ours-5frames": dict(mode="full", replan_frames=5, max_replans=8),
-    "Ours-15frames": dict(mode="full", replan_frames=15, max_replans=3),
-    "Ours-NextStep": dict(mode="next_step", replan_frames=10, max_replans=4),
-    "Ours w/o contact model": dict(mode="no_contact", replan_frames=10, max_replans=4),
-    "Ours w/o closed loop": dict(mode="open_loop", replan_frames=10, max_replans=2),
+    "Ours-NextStep": dict(mode="next_step", replan_frames=15, max_replans=3),
+    "Ours w/o contact model": dict(mode="no_contact", replan_frames=15, max_replans=3),
+    # One plan per stage, executed in segments until it ends (20 frames: two of 15).
+    "Ours w/o closed loop": dict(mode="open_loop", replan_frames=15, max_replans=2),
 }
 
 # --grasp-stack's choices -> LoopConfig.grasp_stack
@@ -194,7 +199,7 @@ def stage_table(planner, garments, category, task_ids, oracle, encoder, args, ep
     from mfjax.control.closed_loop import LoopConfig
 
     stages = episode.stages_from_tasks(task_ids, encoder)
-    config = LoopConfig(**ABLATIONS["Ours (re-plan every 10 frames)"],
+    config = LoopConfig(**ABLATIONS[MAIN],
                         **loop_switches(args)).validate()
     per_stage = {t: [] for t in task_ids}
     t0 = time.time()
@@ -256,7 +261,7 @@ def main(argv=None) -> int:
     ablations = {} if args.no_ablations else dict(ABLATIONS)
     if args.quick:
         ablations = {k: v for k, v in ablations.items() if k in (
-            "Ours (re-plan every 10 frames)", "Ours w/o closed loop")}
+            MAIN, "Ours w/o closed loop")}
     episodes = open(os.path.join(args.out, "episodes.jsonl"), "w")
     finals, titles = [], []
     t0 = time.time()
@@ -314,13 +319,13 @@ def main(argv=None) -> int:
                                   args, episodes)
         if args.stages_only:
             continue
-        rows = run(held, c, plan, ABLATIONS["Ours (re-plan every 10 frames)"],
+        rows = run(held, c, plan, ABLATIONS[MAIN],
                    "I-held-out", oracle_finals, default_text[c])
         by_garment = {r["garment"]: r for r in rows}
         table1.append({"category": c, "set": "held-out garments", **summarize(rows),
                        "iou_with_oracle": rate([r["iou"] for r in rows])})
         if with_arm:
-            arm_rows = run(held, c, plan, {**ABLATIONS["Ours (re-plan every 10 frames)"],
+            arm_rows = run(held, c, plan, {**ABLATIONS[MAIN],
                                            "robot": "arm"}, "IV-arm", oracle_finals, default_text[c])
             agree = [a["success"] == by_garment[a["garment"]]["success"] for a in arm_rows]
             table4.append({"category": c, "n": len(arm_rows),
@@ -335,7 +340,7 @@ def main(argv=None) -> int:
             continue
         zs = zero_shot_garments(args, c, n)
         if zs:
-            rows = run(zs, c, plan, ABLATIONS["Ours (re-plan every 10 frames)"], "I-zero-shot")
+            rows = run(zs, c, plan, ABLATIONS[MAIN], "I-zero-shot")
             table1.append({"category": c, "set": "zero-shot (out-of-range shapes)", **summarize(rows)})
         # Table II: the same garments, the instruction phrased with seen vs unseen
         # templates. The fold is a deterministic function of (garment, seed, matched
@@ -356,7 +361,7 @@ def main(argv=None) -> int:
                     matched += 1
                     rows.append(by_garment[g.name])
                 else:
-                    rows += run([g], c, list(m.task_ids), ABLATIONS["Ours (re-plan every 10 frames)"],
+                    rows += run([g], c, list(m.task_ids), ABLATIONS[MAIN],
                                 f"II-{split}", None, text)
             table2.append({"category": c, "phrasing": split, "matched_default_plan": matched,
                            **summarize(rows)})
@@ -372,7 +377,7 @@ def main(argv=None) -> int:
                 print(f"skip {fn}: {e}", file=sys.stderr)
                 continue
             rows = run([g], g.category, list(stages_for(g.category)),
-                       ABLATIONS["Ours (re-plan every 10 frames)"], "I-meshes")
+                       ABLATIONS[MAIN], "I-meshes")
             table1.append({"category": g.category, "set": f"mesh {fn}", **summarize(rows)})
     episodes.close()
 

@@ -32,7 +32,8 @@ def parse_args(argv=None):
     p.add_argument("--cvae", help="trajectory CVAE checkpoint stem (default: shipped)")
     p.add_argument("--contact", help="contact model checkpoint stem (default: shipped)")
     p.add_argument("--mode", default="full", choices=("full", "next_step", "no_contact", "open_loop"))
-    p.add_argument("--replan-frames", type=int, default=10)
+    p.add_argument("--replan-frames", type=int, default=15,
+                   help="frames per plan (the paper's 10; stages keep about 40 frames of plans)")
     p.add_argument("--robot", default="floating", choices=("floating", "arm"),
                    help="floating grippers, or two xArm6 arms executing them (drawn in the GIF)")
     p.add_argument("--observe", default="vertices", choices=("vertices", "camera"),
@@ -82,9 +83,11 @@ def main(argv=None) -> int:
 
     from mfjax import render
     from mfjax.control import episode
-    from mfjax.control.closed_loop import LoopConfig
+    from mfjax.control.closed_loop import LoopConfig, replans_for
     from mfjax.language import InstructionError
 
+    if not 1 <= args.replan_frames <= 20:
+        return fail(f"--replan-frames must be in 1..20, got {args.replan_frames}")
     try:
         stages = episode.plan_stages(args.instruction, category)
     except InstructionError as e:
@@ -95,7 +98,7 @@ def main(argv=None) -> int:
         return fail(str(e))
     os.makedirs(args.out, exist_ok=True)
     config = LoopConfig(mode=args.mode, replan_frames=args.replan_frames,
-                        max_replans=max(1, 40 // args.replan_frames), robot=args.robot,
+                        max_replans=replans_for(args.replan_frames), robot=args.robot,
                         observe=args.observe).validate()
     with open(os.path.join(args.out, "config.json"), "w") as f:
         json.dump({**vars(args), "task_ids": stages.task_ids, "loop": {

@@ -66,7 +66,7 @@ def test_tables_are_the_means_of_their_episodes(quick_run):
     assert e["stage_area_ratio"] == pytest.approx([e["area_ratio"]], abs=1e-9)
     assert len(e["plans_per_stage"]) == 1 and 1 <= e["plans_per_stage"][0] <= 4
     t3 = {r["method"] for r in read_csv(os.path.join(out, "table3.csv"))}
-    assert t3 == {"Ours (re-plan every 10 frames)", "Ours w/o closed loop"}
+    assert t3 == {evaluate.MAIN, "Ours w/o closed loop"}
     t2_path = os.path.join(out, "table2.csv")
     if os.path.exists(t2_path):  # needs the sentence encoder
         for r in read_csv(t2_path):
@@ -124,3 +124,14 @@ def test_grasp_stack_flag_maps_to_the_loop_config():
     assert switches("--grasp-stack", "bottom_up")["grasp_stack"] == "bottom_up"
     with pytest.raises(SystemExit):
         switches("--grasp-stack", "sometimes")
+
+
+def test_the_main_row_is_the_default_loop_and_stages_are_about_40_frames():
+    from mfjax.control.closed_loop import LoopConfig, replans_for
+    assert LoopConfig(**evaluate.ABLATIONS[evaluate.MAIN]) == LoopConfig()
+    for name, kw in evaluate.ABLATIONS.items():
+        if kw["mode"] != "open_loop":
+            assert kw["max_replans"] == replans_for(kw["replan_frames"]), name
+    assert [replans_for(k) for k in (5, 10, 15, 20)] == [8, 4, 3, 2]
+    with pytest.raises(ValueError, match="replan_frames"):
+        replans_for(0)

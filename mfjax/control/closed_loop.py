@@ -57,9 +57,17 @@ OBSERVATIONS = ("vertices", "camera")
 class LoopConfig:
     """Static settings of the closed loop.
 
-    replan_frames: frames executed per plan (the paper's 10; ablations 5 and 15).
+    replan_frames: frames executed per plan: 15 (the paper's is 10; Table III's ablations
+      are 5, 10 and 15). Session 18 chose 15 on a validation draw of garments (seed 4321,
+      32 per cell, CPU), where it raised pants from 0.84 / 0.75 (held-out / zero-shot) to
+      0.91 / 0.84 and long-sleeve from 0.91 / 0.91 to 0.97 / 0.97, with no-sleeve 1.00 /
+      1.00 and short-sleeve 1.00 / 0.97. Fewer, longer segments carry more of each plan
+      out before the CVAE re-plans from a mid-fold state, which it sees in training only
+      as frames of the oracle's folds; with floating grippers nothing slips, so closing
+      the loop less often costs little here.
     max_replans: plans per stage at most (a stage is `max_replans * replan_frames` frames
-      at most, before the final settle).
+      at most, before the final settle; `replans_for` gives the count that keeps a stage
+      about 40 frames long: 3 at 15 frames, 4 at 10, 8 at 5).
     settle_frames: frames after the release of each stage.
     steps_per_frame: simulator steps per dataset frame (as in the dataset: 6).
     mode: "full"; "next_step" (plan only the next frame); "no_contact" (random contacts
@@ -91,8 +99,8 @@ class LoopConfig:
     finish_plan: mode "full" only: the stage's last plan (the max_replans-th) is executed
       to its end (its M frames resampled to replan_frames) instead of its first
       replan_frames frames. Were each plan to spread what is left of a stage over its M
-      frames, R plans of k frames would leave (1 - k / M)^R of it undone (6 % at the
-      defaults), and nearly every stage runs to the cap; but the CVAE is trained from
+      frames, R plans of k frames would leave (1 - k / M)^R of it undone (6 % at 10
+      frames and 4 plans), and nearly every stage runs to the cap; but the CVAE is trained from
       random start frames too (`TrainConfig.max_start_frame`), and session 16 measured
       this no better (pants 0.84 -> 0.81, long-sleeve 0.91 -> 0.78 held-out, 32
       garments per cell, CPU), so it is off.
@@ -101,8 +109,8 @@ class LoopConfig:
       the default loop compiles as before).
     """
 
-    replan_frames: int = struct.field(pytree_node=False, default=10)
-    max_replans: int = struct.field(pytree_node=False, default=4)
+    replan_frames: int = struct.field(pytree_node=False, default=15)
+    max_replans: int = struct.field(pytree_node=False, default=3)
     settle_frames: int = struct.field(pytree_node=False, default=6)
     steps_per_frame: int = struct.field(pytree_node=False, default=6)
     mode: str = struct.field(pytree_node=False, default="full")
@@ -147,6 +155,17 @@ class LoopConfig:
         fields)."""
         return contact_sel.SelectionConfig.for_points(
             num_points, primary_min_motion=self.contact_primary_motion, **overrides)
+
+
+STAGE_FRAMES = 40  # frames of plans a stage may run (before its settle), at least
+
+
+def replans_for(replan_frames: int) -> int:
+    """Plans per stage that give a stage at least `STAGE_FRAMES` frames of plans when each
+    plan runs `replan_frames` frames (8 at 5, 4 at 10, 3 at 15, 2 at 20)."""
+    if replan_frames < 1:
+        raise ValueError(f"replan_frames must be >= 1, got {replan_frames}")
+    return -(-STAGE_FRAMES // replan_frames)
 
 
 @struct.dataclass
