@@ -20,8 +20,8 @@ held point follows its plan.
 Everything is one pure function of one garment (`fold_closed_loop`); `jit` it, and `vmap`
 it over garments for an evaluation. Consecutive stages of one gripper count are one
 `lax.scan` over stages (a stage's kind is a traced flag), so a three-stage fold traces and
-compiles its stage body (CVAE, contact ensemble, simulator) once, not three times. The ablations of the paper's Table III are switches
-of `LoopConfig` (all static).
+compiles its stage body (CVAE, contact ensemble, simulator) once, not three times. The
+ablations of the paper's Table III are switches of `LoopConfig` (all static).
 
 Hardware switches (`LoopConfig.robot`, `.observe`): with `robot="arm"` two xArm6 arms
 execute the grippers' waypoints (`mfjax.robot.loop`: arms assigned at a stage's first
@@ -36,6 +36,7 @@ held grasp is the observed point nearest its gripper.
 from __future__ import annotations
 
 import functools
+import itertools
 from typing import Any, Sequence
 
 import jax
@@ -441,20 +442,16 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
 
     # Consecutive stages with one gripper count run as one scan over stages (their
     # contact selection's static shapes differ between counts).
-    runs, s0 = [], 0
-    for s in range(1, len(stage_grippers) + 1):
-        if s == len(stage_grippers) or stage_grippers[s] != stage_grippers[s0]:
-            runs.append((s0, s))
-            s0 = s
     carry = (state, key, arm_setup.q_park if arm_mode else jnp.zeros(()))
-    outs = []
-    for a, b in runs:
+    outs, a = [], 0
+    for num_grippers, run in itertools.groupby(stage_grippers):
+        b = a + len(list(run))
         xs = (stage_embeddings[a:b], lower_flags[a:b], stack_flags[a:b])
-        carry, out = jax.lax.scan(functools.partial(run_stage, int(stage_grippers[a])), carry, xs)
+        carry, out = jax.lax.scan(functools.partial(run_stage, int(num_grippers)), carry, xs)
         outs.append(out)
+        a = b
     state = carry[0]
-    cat = lambda *a: jnp.concatenate(a, axis=0)
-    out = jax.tree.map(cat, *outs) if len(outs) > 1 else outs[0]
+    out = jax.tree.map(lambda *runs: jnp.concatenate(runs, axis=0), *outs)
     per_stage_frames = lambda a: a.reshape((-1,) + a.shape[2:])  # [S, F, ...] -> [S*F, ...]
     arm_trace = cam_trace = None
     if arm_mode:
