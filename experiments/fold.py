@@ -86,8 +86,12 @@ def main(argv=None) -> int:
     from mfjax.control.closed_loop import LoopConfig, replans_for
     from mfjax.language import InstructionError
 
-    if not 1 <= args.replan_frames <= 20:
-        return fail(f"--replan-frames must be in 1..20, got {args.replan_frames}")
+    try:  # LoopConfig.validate bounds --replan-frames (the only free number here)
+        config = LoopConfig(mode=args.mode, replan_frames=args.replan_frames,
+                            max_replans=replans_for(args.replan_frames), robot=args.robot,
+                            observe=args.observe).validate()
+    except ValueError as e:
+        return fail(f"--replan-frames: {e}")
     try:
         stages = episode.plan_stages(args.instruction, category)
     except InstructionError as e:
@@ -97,9 +101,6 @@ def main(argv=None) -> int:
     except ValueError as e:
         return fail(str(e))
     os.makedirs(args.out, exist_ok=True)
-    config = LoopConfig(mode=args.mode, replan_frames=args.replan_frames,
-                        max_replans=replans_for(args.replan_frames), robot=args.robot,
-                        observe=args.observe).validate()
     with open(os.path.join(args.out, "config.json"), "w") as f:
         json.dump({**vars(args), "task_ids": stages.task_ids, "loop": {
             "mode": config.mode, "replan_frames": config.replan_frames,

@@ -42,7 +42,8 @@ def test_fold_writes_the_gif_the_png_and_the_metrics(small_fold):
     ([], "give --category"),
     (["--category", "pants", "--mesh", "/nonexistent/shirt.obj"], "cannot use the garment"),
     (["--category", "pants", "--instruction", "fold the left sleeve over the chest"], "sleeve"),
-    (["--category", "pants", "--replan-frames", "0"], "--replan-frames must be in 1..20"),
+    (["--category", "pants", "--replan-frames", "0"], "--replan-frames: replan_frames must be"),
+    (["--category", "pants", "--replan-frames", "25"], "replan_frames must be in 1..20"),
 ])
 def test_bad_input_is_refused_with_a_message(argv, message, tmp_path, capsys):
     if "--instruction" not in argv:
