@@ -36,7 +36,7 @@ import numpy as np
 
 from mfjax import metrics, sim
 from mfjax.folding.plans import FoldTiming
-from mfjax.folding.program import GRASP_CAPACITY, SEPARATE_ITERATIONS, plan_stage_inputs
+from mfjax.folding.program import GRASP_CAPACITY, SEPARATE_ITERATIONS, batched_plan_stage_inputs
 from mfjax.folding.stages import DEFAULT_SEQUENCE, SEQUENCES, task_id
 from mfjax.garments import procedural
 from mfjax.garments.garment import CATEGORIES
@@ -302,22 +302,6 @@ def prepare_shard(config: GenConfig, spec: ShardSpec, params: np.ndarray | None 
 
 # ----------------------------------------------------------------------------- device
 
-def _stage_inputs(model, state, keypoints, category: str, side: str, timing: FoldTiming):
-    """One garment's stage plan: controls [T, 2, 3] / [T, 2], grasp ids [2, K], grasp
-    points [2, 3], active [2] (`program.plan_stage_inputs`, the planning half of
-    `program.fold_stage`; the rollout, shared by every category and side, is compiled
-    apart, see `_rollout_fn`)."""
-    inp = plan_stage_inputs(model, state, keypoints, category, side, timing)
-    return (inp.gripper_pos, inp.gripper_on, inp.grasp_vertex_ids, inp.plan.grasp_points,
-            inp.plan.active)
-
-
-@functools.lru_cache(maxsize=None)
-def _stage_inputs_fn(category: str, side: str, timing: FoldTiming):
-    return jax.jit(jax.vmap(functools.partial(_stage_inputs, category=category, side=side,
-                                              timing=timing)))
-
-
 @functools.lru_cache(maxsize=None)
 def _rollout_fn(steps_per_frame: int, self_collision: bool):
     def f(model, state, pos, on):
@@ -405,7 +389,7 @@ class ShardFolder:
                     # `program.fold_sequence_host` does), so the first steps do not pop.
                     states[i] = _to_numpy(sim.init_batch(self._single(models[i]),
                                                          separate_iterations=SEPARATE_ITERATIONS))
-                fn = _stage_inputs_fn(wave[i].spec.category, side, self.timing)
+                fn = batched_plan_stage_inputs(wave[i].spec.category, side, self.timing)
                 inputs[i] = _to_numpy(fn(self._single(models[i]), self._single(states[i]),
                                          self._single(wave[i].keypoints)))
             pending = list(active)
@@ -453,7 +437,7 @@ class ShardFolder:
             for c in range(0, len(members), self.num_devices):
                 chunk = members[c:c + self.num_devices]
                 padded = chunk + [chunk[0]] * (self.num_devices - len(chunk))
-                args = self._put([(models[i], states[i], inputs[i][0], inputs[i][1])
+                args = self._put([(models[i], states[i], inputs[i].gripper_pos, inputs[i].gripper_on)
                                   for i in padded])
                 launched.append((chunk, fn(*args)))  # asynchronous: all groups in flight
         results = {}
@@ -468,7 +452,8 @@ class ShardFolder:
                 new_state):
         q, s, _ = step
         b = len(prep.garments)
-        pos, on, gids, grasp_points, active = inputs
+        pos, on, gids = inputs.gripper_pos, inputs.gripper_on, inputs.grasp_vertex_ids
+        grasp_points, active = inputs.plan.grasp_points, inputs.plan.active
         k = self.timing.steps_per_frame
         x0 = np.asarray(state0.positions)[:b]
         allf = np.concatenate([x0[:, None], frames[:b]], axis=1)  # [b, F + 1, V, 3]

@@ -125,7 +125,10 @@ def fold_stage(model: sim.ClothModel, state: sim.ClothState, keypoints, category
 # rollout once for every stage (a T-shirt's three stages compiled the fused stage three
 # times, 12-14 s each on the 2-core CPU).
 @functools.lru_cache(maxsize=None)
-def _batched_plan(category: str, side: str, timing: FoldTiming):
+def batched_plan_stage_inputs(category: str, side: str, timing: FoldTiming):
+    """`plan_stage_inputs` as jit(vmap) over a padded batch, one compilation per (category,
+    side, timing): (model, state, keypoints) -> StageInputs (batched). The oracle here and
+    the dataset generator share it."""
     return jax.jit(jax.vmap(functools.partial(plan_stage_inputs, category=category, side=side,
                                               timing=timing)))
 
@@ -153,7 +156,7 @@ def fold_stage_batch(model, state, keypoints, category: str, side: str,
 
     Returns (state, StageResult batched, model with the capacities finally used).
     """
-    inputs = _batched_plan(category, side, timing)(model, state, keypoints)
+    inputs = batched_plan_stage_inputs(category, side, timing)(model, state, keypoints)
     for attempt in range(max_retries + 1):
         # (a reallocation changes only the collision capacities: the plan stays valid)
         new_state, result = _batched_rollout(timing, self_collision)(model, state, inputs)
