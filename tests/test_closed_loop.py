@@ -260,6 +260,27 @@ def test_finish_plan_carries_the_last_plan_to_its_end(planner, garments, stages)
         np.testing.assert_allclose(gained, path(1.0) - path(k / 20), atol=2e-4)
 
 
+def test_replan_tolerance_keeps_a_followed_plan_and_replans_a_left_one(planner, garments, stages):
+    """replan_tolerance: a tolerance no execution meets re-plans every segment, as the
+    default loop does; one every execution meets keeps the stage's first plan while it
+    has frames, as the open loop executes it (the moving planner plans motion throughout,
+    so neither is judged done early)."""
+    one = garments[:1]
+    run = lambda cfg: episode.run_closed_loop(planner, one, stages, seed=0, config=cfg)
+    v = one[0].num_vertices
+    default = run(LOOP)["final"][0, :v]
+    always = run(LOOP.replace(replan_tolerance=1e-9))["final"][0, :v]
+    np.testing.assert_allclose(always, default, atol=1e-5)
+    never = run(LOOP.replace(replan_tolerance=1e3))["final"][0, :v]
+    open_loop = run(LOOP.replace(mode="open_loop"))["final"][0, :v]
+    np.testing.assert_allclose(never, open_loop, atol=1e-5)
+    assert np.abs(open_loop - default).max() > 1e-3  # the two behaviours differ
+    for bad in (dict(replan_tolerance=-0.1), dict(replan_tolerance=0.05, mode="open_loop"),
+                dict(replan_tolerance=0.05, observe="camera")):
+        with pytest.raises(ValueError, match="replan_tolerance"):
+            LOOP.replace(**bad).validate()
+
+
 def test_execute_stages_rejects_bad_input(planner, garments, stages, perfect):
     oracle, _ = perfect
     with pytest.raises(ValueError, match="vertices"):

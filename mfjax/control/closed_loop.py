@@ -105,6 +105,16 @@ class LoopConfig:
       random start frames too (`TrainConfig.max_start_frame`), and session 16 measured
       this no better (pants 0.84 -> 0.81, long-sleeve 0.91 -> 0.78 held-out, 32
       garments per cell, CPU), so it is off.
+    replan_tolerance: metres; 0 (the default): every segment executes a new plan. Above
+      0, a segment re-plans only when the observed cloud has left the plan it is
+      executing (mean point distance from the plan's frame for this moment above the
+      tolerance) or that plan has no frames left; otherwise it executes the plan's next
+      `replan_frames` frames (mode "full" with fixed vertex ids only). Session 19, pants
+      on the validation draw (seed 4321, 32 garments per cell, CPU), held-out / zero-shot:
+      0 (re-plan always) 0.91 / 0.84, 0.05 m 1.00 / 0.75, 1000 m (keep the first plan
+      while it lasts) 1.00 / 0.69: the first plan from the flat garment folds in-range
+      shapes better unchanged, re-plans rescue out-of-range ones; no tolerance beat
+      re-planning always on both, so it is off.
     record_plans: keep each stage's first plan (the CVAE's trajectory from the stage's
       first observation) in `LoopTrace.plans` (off by default: the trace stays small and
       the default loop compiles as before).
@@ -125,6 +135,7 @@ class LoopConfig:
     grasp_stack: bool | str = struct.field(pytree_node=False, default=False)
     contact_primary_motion: float = struct.field(pytree_node=False, default=0.5)
     finish_plan: bool = struct.field(pytree_node=False, default=False)
+    replan_tolerance: float = struct.field(pytree_node=False, default=0.0)
 
     def validate(self) -> "LoopConfig":
         if self.mode not in MODES:
@@ -142,6 +153,12 @@ class LoopConfig:
                              f"got {self.grasp_stack!r}")
         if not 0.0 <= self.contact_primary_motion < 1.0:
             raise ValueError(f"contact_primary_motion must be in [0, 1), got {self.contact_primary_motion}")
+        if not self.replan_tolerance >= 0.0:
+            raise ValueError(f"replan_tolerance must be >= 0 (metres), got {self.replan_tolerance}")
+        if self.replan_tolerance > 0.0 and (self.mode != "full" or self.observe != "vertices"
+                                            or self.finish_plan):
+            raise ValueError('replan_tolerance needs mode="full", observe="vertices" and no '
+                             "finish_plan (it compares the cloud with the plan point by point)")
         if self.max_replans < 1 or self.settle_frames < 0 or self.steps_per_frame < 1:
             raise ValueError("max_replans >= 1, settle_frames >= 0, steps_per_frame >= 1")
         return self
@@ -291,7 +308,7 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
         key, k_stage = jax.random.split(key)
 
         def one_plan(carry, r):
-            st, held_idx, held_valid, done, first_traj, kk, ext = carry
+            st, held_idx, held_valid, done, first_traj, cur_traj, plan_t, kk, ext = carry
             kk, k_plan, k_cont = jax.random.split(kk, 3)
             ext_out = {}
             if camera_mode:
@@ -313,6 +330,16 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
             else:
                 pts = st.positions[point_ids]
             traj = _plan(planner, pts, emb, k_plan)  # [21, N, 3]
+            last_frame = traj.shape[0] - 1
+            keep = jnp.asarray(False)
+            if config.replan_tolerance > 0:
+                # Keep executing the current plan while the garment follows it.
+                expected = cur_traj[jnp.clip(plan_t, 0, last_frame)]
+                dev = jnp.mean(jnp.linalg.norm(pts - expected, axis=-1))
+                keep = (r > 0) & (plan_t < last_frame) & (dev <= config.replan_tolerance)
+                fresh_motion = jnp.max(jnp.linalg.norm(traj[-1] - traj[0], axis=-1))
+                traj = jnp.where(keep, cur_traj, traj)
+                t0 = jnp.where(keep, plan_t, 0)
             if config.mode == "open_loop" or config.record_plans:
                 first_traj = jnp.where(r == 0, traj, first_traj)
             if config.mode == "open_loop":
@@ -320,20 +347,27 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
                 idx = jnp.clip(jnp.arange(1, k + 1) + r * k, 0, traj.shape[0] - 1)
                 seg = first_traj[idx]  # [k, N, 3]
                 goal = seg[-1]
+            elif config.replan_tolerance > 0:
+                seg = traj[jnp.clip(t0 + jnp.arange(1, k + 1), 0, last_frame)]
+                goal = seg[-1]
             else:
                 seg = traj[1:horizon + 1]
                 goal = traj[horizon]
                 if horizon < k:  # next-step: hold the one-frame goal for k frames
                     seg = jnp.concatenate([seg, jnp.repeat(seg[-1:], k - horizon, axis=0)])
-                last_frame = traj.shape[0] - 1
                 if config.finish_plan and config.mode == "full" and k < last_frame:
                     # The cap's last plan runs to its end, not to its frame k.
                     end = np.round(np.linspace(0, last_frame, k + 1)[1:]).astype(np.int32)
                     last = r == config.max_replans - 1
                     seg = jnp.where(last, traj[end], seg)
                     goal = jnp.where(last, traj[last_frame], goal)
-            motion = jnp.max(jnp.linalg.norm(traj[-1] - traj[0], axis=-1))
-            now_done = done | ((r > 0) & (motion < config.done_motion))
+            if config.replan_tolerance > 0:
+                # A kept plan is not done; a new one is when it plans no motion.
+                now_done = done | ((r > 0) & ~keep & (fresh_motion < config.done_motion))
+                cur_traj, plan_t = traj, t0 + k
+            else:
+                motion = jnp.max(jnp.linalg.norm(traj[-1] - traj[0], axis=-1))
+                now_done = done | ((r > 0) & (motion < config.done_motion))
             # Grasp: a new one at the stage's first plan; afterwards keep the held points.
             region = contact_sel.lower_half_mask(pts) | ~lower_half
 
@@ -398,12 +432,13 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
             else:
                 ctrl = _segment_controls(start, way, active, spf)
                 st, fr = sim.rollout(model, st, ctrl, spf)
-            return (st, idx, valid, now_done, first_traj, kk, ext), (fr, pts[idx], valid & (r == 0) | (valid & ~now_done), ~now_done, ext_out)
+            return (st, idx, valid, now_done, first_traj, cur_traj, plan_t, kk, ext), (fr, pts[idx], valid & (r == 0) | (valid & ~now_done), ~now_done, ext_out)
 
+        no_plan = jnp.zeros((planner.cvae_config.num_frames, point_ids.shape[0], 3), jnp.float32)
         init = (state, jnp.zeros(2, jnp.int32), jnp.zeros(2, bool), jnp.asarray(False),
-                jnp.zeros((planner.cvae_config.num_frames, point_ids.shape[0], 3), jnp.float32),
-                k_stage, {"q": q_arm} if arm_mode else {})
-        (state, _, _, _, first_plan, _, ext), (fr, cpos, cval, active, ext_out) = jax.lax.scan(
+                no_plan, no_plan, jnp.asarray(0, jnp.int32), k_stage,
+                {"q": q_arm} if arm_mode else {})
+        (state, _, _, _, first_plan, _, _, _, ext), (fr, cpos, cval, active, ext_out) = jax.lax.scan(
             one_plan, init, jnp.arange(config.max_replans))
         out = dict(contacts=cpos, valid=cval, used=jnp.sum(active.astype(jnp.int32)),
                    plan=first_plan if config.record_plans else None)

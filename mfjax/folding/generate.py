@@ -452,7 +452,7 @@ class ShardFolder:
                 new_state):
         q, s, _ = step
         b = len(prep.garments)
-        pos, on, gids = inputs.gripper_pos, inputs.gripper_on, inputs.grasp_vertex_ids
+        pos, gids = inputs.gripper_pos, inputs.grasp_vertex_ids
         grasp_points, active = inputs.plan.grasp_points, inputs.plan.active
         k = self.timing.steps_per_frame
         x0 = np.asarray(state0.positions)[:b]
