@@ -331,7 +331,6 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
                 pts = st.positions[point_ids]
             traj = _plan(planner, pts, emb, k_plan)  # [21, N, 3]
             last_frame = traj.shape[0] - 1
-            keep = jnp.asarray(False)
             if config.replan_tolerance > 0:
                 # Keep executing the current plan while the garment follows it.
                 expected = cur_traj[jnp.clip(plan_t, 0, last_frame)]
@@ -344,7 +343,7 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
                 first_traj = jnp.where(r == 0, traj, first_traj)
             if config.mode == "open_loop":
                 # Execute the one plan made at the stage's start, segment after segment.
-                idx = jnp.clip(jnp.arange(1, k + 1) + r * k, 0, traj.shape[0] - 1)
+                idx = jnp.clip(jnp.arange(1, k + 1) + r * k, 0, last_frame)
                 seg = first_traj[idx]  # [k, N, 3]
                 goal = seg[-1]
             elif config.replan_tolerance > 0:
