@@ -331,23 +331,26 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
                 pts = st.positions[point_ids]
             traj = _plan(planner, pts, emb, k_plan)  # [21, N, 3]
             last_frame = traj.shape[0] - 1
+            # The k frames of a plan after its frame t.
+            window = lambda plan, t: plan[jnp.clip(t + jnp.arange(1, k + 1), 0, last_frame)]
+            motion = jnp.max(jnp.linalg.norm(traj[-1] - traj[0], axis=-1))  # the new plan's
+            keep = jnp.asarray(False)  # go on with the current plan, not the new one
             if config.replan_tolerance > 0:
                 # Keep executing the current plan while the garment follows it.
                 expected = cur_traj[jnp.clip(plan_t, 0, last_frame)]
                 dev = jnp.mean(jnp.linalg.norm(pts - expected, axis=-1))
                 keep = (r > 0) & (plan_t < last_frame) & (dev <= config.replan_tolerance)
-                fresh_motion = jnp.max(jnp.linalg.norm(traj[-1] - traj[0], axis=-1))
                 traj = jnp.where(keep, cur_traj, traj)
                 t0 = jnp.where(keep, plan_t, 0)
+                cur_traj, plan_t = traj, t0 + k
             if config.mode == "open_loop" or config.record_plans:
                 first_traj = jnp.where(r == 0, traj, first_traj)
             if config.mode == "open_loop":
                 # Execute the one plan made at the stage's start, segment after segment.
-                idx = jnp.clip(jnp.arange(1, k + 1) + r * k, 0, last_frame)
-                seg = first_traj[idx]  # [k, N, 3]
+                seg = window(first_traj, r * k)  # [k, N, 3]
                 goal = seg[-1]
             elif config.replan_tolerance > 0:
-                seg = traj[jnp.clip(t0 + jnp.arange(1, k + 1), 0, last_frame)]
+                seg = window(traj, t0)
                 goal = seg[-1]
             else:
                 seg = traj[1:horizon + 1]
@@ -360,13 +363,8 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
                     last = r == config.max_replans - 1
                     seg = jnp.where(last, traj[end], seg)
                     goal = jnp.where(last, traj[last_frame], goal)
-            if config.replan_tolerance > 0:
-                # A kept plan is not done; a new one is when it plans no motion.
-                now_done = done | ((r > 0) & ~keep & (fresh_motion < config.done_motion))
-                cur_traj, plan_t = traj, t0 + k
-            else:
-                motion = jnp.max(jnp.linalg.norm(traj[-1] - traj[0], axis=-1))
-                now_done = done | ((r > 0) & (motion < config.done_motion))
+            # A kept plan is not done; a new one is when it plans no motion.
+            now_done = done | ((r > 0) & ~keep & (motion < config.done_motion))
             # Grasp: a new one at the stage's first plan; afterwards keep the held points.
             region = contact_sel.lower_half_mask(pts) | ~lower_half
 
