@@ -84,6 +84,11 @@ def parse_args(argv=None):
                    help="at least one contact among the points the plan moves at least this "
                         "fraction of the most (LoopConfig.contact_primary_motion; 0: off; "
                         "default: LoopConfig's)")
+    p.add_argument("--replan-tolerance", type=float, default=None,
+                   help="metres: re-plan only when the observed cloud has left the executed "
+                        "plan by more than this mean distance (LoopConfig.replan_tolerance; "
+                        "0: re-plan every segment; default: LoopConfig's); the full loop and "
+                        "its re-planning rows only")
     p.add_argument("--arm", action="store_true", help="Table IV (arms vs floating) also in --quick")
     p.add_argument("--no-arm", action="store_true", help="skip Table IV")
     p.add_argument("--arm-only", action="store_true",
@@ -99,13 +104,16 @@ def parse_args(argv=None):
     return p.parse_args(argv)
 
 
-def loop_switches(args) -> dict:
-    """LoopConfig fields set from the command line (the rest stay LoopConfig's defaults)."""
+def loop_switches(args, mode: str = "full") -> dict:
+    """LoopConfig fields set from the command line (the rest stay LoopConfig's defaults)
+    for a loop of `mode` (the tolerance switch compares with a whole plan: "full" only)."""
     out = {}
     if args.grasp_stack is not None:
         out["grasp_stack"] = GRASP_STACK[args.grasp_stack]
     if args.contact_primary_motion is not None:
         out["contact_primary_motion"] = args.contact_primary_motion
+    if args.replan_tolerance is not None and mode == "full":
+        out["replan_tolerance"] = args.replan_tolerance
     return out
 
 
@@ -244,6 +252,11 @@ def main(argv=None) -> int:
     from mfjax.language import InstructionError, match_instruction, sample_instruction, stages_for
     from tqdm import tqdm
 
+    try:  # the switches' bounds are LoopConfig's (checked before any model loads)
+        LoopConfig(**ABLATIONS[MAIN], **loop_switches(args)).validate()
+    except ValueError as e:
+        raise SystemExit(f"evaluate: {e}")
+
     encoder = None
     if args.embeddings:
         from mfjax.training.cvae import EmbeddingTable
@@ -268,7 +281,7 @@ def main(argv=None) -> int:
 
     def run(garments, category, task_ids, cfg_kw, tag, oracle_finals=None, instruction=None):
         stages = episode.stages_from_tasks(task_ids, encoder or text_encoder)
-        config = LoopConfig(**cfg_kw, **loop_switches(args)).validate()
+        config = LoopConfig(**cfg_kw, **loop_switches(args, cfg_kw["mode"])).validate()
         rows = []
         t_run = time.time()
         for s, chunk, n_real in batches(garments, args):

@@ -34,6 +34,9 @@ def parse_args(argv=None):
     p.add_argument("--mode", default="full", choices=("full", "next_step", "no_contact", "open_loop"))
     p.add_argument("--replan-frames", type=int, default=15,
                    help="frames per plan (the paper's 10; stages keep about 40 frames of plans)")
+    p.add_argument("--replan-tolerance", type=float, default=0.0,
+                   help="metres: re-plan only when the observed cloud has left the plan by "
+                        "more than this mean distance (0: re-plan every segment; full mode)")
     p.add_argument("--robot", default="floating", choices=("floating", "arm"),
                    help="floating grippers, or two xArm6 arms executing them (drawn in the GIF)")
     p.add_argument("--observe", default="vertices", choices=("vertices", "camera"),
@@ -86,12 +89,13 @@ def main(argv=None) -> int:
     from mfjax.control.closed_loop import LoopConfig, replans_for
     from mfjax.language import InstructionError
 
-    try:  # LoopConfig.validate bounds --replan-frames (the only free number here)
+    try:  # LoopConfig.validate bounds --replan-frames and --replan-tolerance
         config = LoopConfig(mode=args.mode, replan_frames=args.replan_frames,
                             max_replans=replans_for(args.replan_frames), robot=args.robot,
-                            observe=args.observe).validate()
+                            observe=args.observe, replan_tolerance=args.replan_tolerance).validate()
     except ValueError as e:
-        return fail(f"--replan-frames: {e}")
+        flag = "--replan-tolerance" if "replan_tolerance" in str(e) else "--replan-frames"
+        return fail(f"{flag}: {e}")
     try:
         stages = episode.plan_stages(args.instruction, category)
     except InstructionError as e:
@@ -105,7 +109,7 @@ def main(argv=None) -> int:
         json.dump({**vars(args), "task_ids": stages.task_ids, "loop": {
             "mode": config.mode, "replan_frames": config.replan_frames,
             "max_replans": config.max_replans, "robot": config.robot,
-            "observe": config.observe}}, f, indent=2)
+            "observe": config.observe, "replan_tolerance": config.replan_tolerance}}, f, indent=2)
     print(f"{garment.name}: {garment.num_vertices} vertices; stages {stages.task_ids}", flush=True)
     # The oracle (the IoU's reference) compiles and runs in a second thread beside the
     # closed loop: XLA compiles on one core, so the two compilations overlap.

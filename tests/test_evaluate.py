@@ -115,7 +115,7 @@ def test_padded_batches_fill_the_last_batch_and_score_only_real_rows():
     assert evaluate.padded(auto) == (jax.default_backend() != "cpu")
 
 
-def test_grasp_stack_flag_maps_to_the_loop_config():
+def test_loop_switch_flags_map_to_the_loop_config():
     def switches(*flag):
         return evaluate.loop_switches(evaluate.parse_args(["--out", "/tmp/unused", *flag]))
     assert "grasp_stack" not in switches()  # LoopConfig's default stands
@@ -124,6 +124,13 @@ def test_grasp_stack_flag_maps_to_the_loop_config():
     assert switches("--grasp-stack", "bottom_up")["grasp_stack"] == "bottom_up"
     with pytest.raises(SystemExit):
         switches("--grasp-stack", "sometimes")
+    assert "replan_tolerance" not in switches()
+    args = evaluate.parse_args(["--out", "/tmp/unused", "--replan-tolerance", "0.05"])
+    assert evaluate.loop_switches(args)["replan_tolerance"] == 0.05
+    # Only the full loop compares with a whole plan; the ablation rows keep their loops.
+    assert "replan_tolerance" not in evaluate.loop_switches(args, "open_loop")
+    with pytest.raises(SystemExit, match="replan_tolerance must be >= 0"):
+        evaluate.main(["--out", "/tmp/unused", "--replan-tolerance", "-1"])
 
 
 def test_the_main_row_is_the_default_loop_and_stages_are_about_40_frames():

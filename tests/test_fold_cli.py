@@ -44,6 +44,9 @@ def test_fold_writes_the_gif_the_png_and_the_metrics(small_fold):
     (["--category", "pants", "--instruction", "fold the left sleeve over the chest"], "sleeve"),
     (["--category", "pants", "--replan-frames", "0"], "--replan-frames: replan_frames must be"),
     (["--category", "pants", "--replan-frames", "25"], "replan_frames must be in 1..20"),
+    (["--category", "pants", "--replan-tolerance", "-0.1"], "--replan-tolerance: replan_tolerance must be"),
+    (["--category", "pants", "--replan-tolerance", "0.05", "--mode", "open_loop"],
+     '--replan-tolerance: replan_tolerance needs mode="full"'),
 ])
 def test_bad_input_is_refused_with_a_message(argv, message, tmp_path, capsys):
     if "--instruction" not in argv:
