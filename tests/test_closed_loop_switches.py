@@ -1,0 +1,118 @@
+"""The closed loop's switches with small random-weight models: grasp_stack, the ablation
+modes of Table III, finish_plan, replan_tolerance and the config's refusals (one garment
+per run; tests/test_closed_loop.py has the loop's mechanics)."""
+
+import numpy as np
+import pytest
+
+from loop_models import LOOP, bottom_up_stage, moving_planner, two_tshirts
+from mfjax.control import episode
+from mfjax.control.closed_loop import LoopConfig
+
+
+@pytest.fixture(scope="module")
+def planner():
+    return moving_planner(advance=0.2, lift=0.1)
+
+
+@pytest.fixture(scope="module")
+def garments():
+    return two_tshirts()
+
+
+@pytest.fixture(scope="module")
+def stages():
+    return bottom_up_stage()
+
+
+@pytest.fixture(scope="module")
+def alone(planner, garments, stages):
+    """Garment 0 folded alone by the test loop (tests/test_closed_loop.py: as in a batch)."""
+    return episode.run_closed_loop(planner, garments[:1], stages, seed=0, config=LOOP)
+
+
+def test_grasp_stack_bottom_up_pinches_only_bottom_up_stages(planner, garments, stages, alone):
+    """grasp_stack="bottom_up" folds a bottom-up stage as grasp_stack=True does and a side
+    fold (same embedding and grippers) as grasp_stack=False does."""
+    side = episode.StagePlan(["short-sleeve/left"], stages.embeddings, stages.grippers, [1.0])
+    assert stages.lower_half == (True,) and side.lower_half == (False,)
+    finals = {}
+    runs = [("bottom", stages, True), ("bottom", stages, "bottom_up"), ("side", side, False),
+            ("side", side, "bottom_up")]
+    for name, plan, stack in runs:
+        finals[name, stack] = episode.run_closed_loop(
+            planner, garments[:1], plan, seed=0, config=LOOP.replace(grasp_stack=stack))["final"][0]
+    v = garments[0].num_vertices
+    assert all(np.all(np.isfinite(f[:v])) for f in finals.values())
+    np.testing.assert_array_equal(finals["bottom", "bottom_up"], finals["bottom", True])
+    np.testing.assert_array_equal(finals["side", "bottom_up"], finals["side", False])
+    # The pinch changes the fold (`alone`: the bottom-up stage unpinched), so the
+    # equalities above say something.
+    assert np.abs(finals["bottom", True][:v] - alone["final"][0, :v]).max() > 1e-2
+    with pytest.raises(ValueError, match="grasp_stack"):
+        LOOP.replace(grasp_stack="all").validate()
+
+
+@pytest.mark.parametrize("mode", ["no_contact", "open_loop", "next_step", "primary_motion"])
+def test_ablation_modes_run(planner, garments, stages, mode):
+    switch = {"mode": mode}
+    if mode == "primary_motion":  # the other side of the switch from the default
+        switch = {"contact_primary_motion": 0.0 if LoopConfig().contact_primary_motion else 0.5}
+    cfg = LOOP.replace(**switch)
+    out = episode.run_closed_loop(planner, garments[:1], stages, seed=0, config=cfg)
+    assert np.all(np.isfinite(out["final"][0, : garments[0].num_vertices]))
+
+
+def test_bad_config_is_rejected():
+    with pytest.raises(ValueError, match="mode"):
+        LoopConfig(mode="teleport").validate()
+    with pytest.raises(ValueError, match="replan_frames"):
+        LoopConfig(replan_frames=0).validate()
+    with pytest.raises(ValueError, match="contact_primary_motion"):
+        LoopConfig(contact_primary_motion=1.0).validate()
+
+
+def test_finish_plan_carries_the_last_plan_to_its_end(planner, garments, stages):
+    """Two plans of k = 3 frames. The moving planner's path from an observation is
+    (0, 0.2 u, 0.1 sin(pi u)) times the cloud's radius at frame f = 20 u. The second plan
+    keeps the held grasp and follows its path exactly (the contact direction turns only
+    the first), so with finish_plan the held points end that plan at its frame 20 rather
+    than its frame k: their displacement differs by the path from u = k / 20 to 1."""
+    k = LOOP.replan_frames
+    runs = {f: episode.run_closed_loop(planner, garments[:1], stages, seed=0,
+                                       config=LOOP.replace(finish_plan=f)) for f in (False, True)}
+    fr = {f: r["frames"][0] for f, r in runs.items()}
+    np.testing.assert_array_equal(fr[True][:k], fr[False][:k])  # the first plan alike
+    ids = runs[False]["point_ids"][0]
+    obs = fr[False][k - 1][ids]  # what the second plan observes
+    scale = np.max(np.linalg.norm(obs - obs.mean(0), axis=-1))
+    path = lambda u: scale * np.array([0.0, 0.2 * u, 0.1 * np.sin(np.pi * u)])
+    tr = runs[False]["trace"]
+    held = tr.contacts[0, 0, 1][tr.contact_valid[0, 0, 1]]
+    assert len(held) > 0
+    for c in held:
+        v = ids[np.argmin(np.linalg.norm(obs - c, axis=-1))]
+        gained = fr[True][2 * k - 1, v] - fr[False][2 * k - 1, v]
+        np.testing.assert_allclose(gained, path(1.0) - path(k / 20), atol=2e-4)
+
+
+def test_replan_tolerance_keeps_a_followed_plan_and_replans_a_left_one(planner, garments, stages,
+                                                                      alone):
+    """replan_tolerance: a tolerance no execution meets re-plans every segment, as the
+    default loop does; one every execution meets keeps the stage's first plan while it
+    has frames, as the open loop executes it (the moving planner plans motion throughout,
+    so neither is judged done early)."""
+    one = garments[:1]
+    run = lambda cfg: episode.run_closed_loop(planner, one, stages, seed=0, config=cfg)
+    v = one[0].num_vertices
+    default = alone["final"][0, :v]
+    always = run(LOOP.replace(replan_tolerance=1e-9))["final"][0, :v]
+    np.testing.assert_allclose(always, default, atol=1e-5)
+    never = run(LOOP.replace(replan_tolerance=1e3))["final"][0, :v]
+    open_loop = run(LOOP.replace(mode="open_loop"))["final"][0, :v]
+    np.testing.assert_allclose(never, open_loop, atol=1e-5)
+    assert np.abs(open_loop - default).max() > 1e-3  # the two behaviours differ
+    for bad in (dict(replan_tolerance=-0.1), dict(replan_tolerance=0.05, mode="open_loop"),
+                dict(replan_tolerance=0.05, observe="camera")):
+        with pytest.raises(ValueError, match="replan_tolerance"):
+            LOOP.replace(**bad).validate()
