@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from mfjax.control.closed_loop import LoopConfig, Planner
 from mfjax.models import contact_cvae as cc
@@ -46,3 +47,20 @@ def bottom_up_stage():
     rng = np.random.default_rng(0)
     return episode.StagePlan(["short-sleeve/bottom-up"],
                              rng.normal(size=(1, 8)).astype(np.float32), (2,), [1.0])
+
+
+# Module fixtures for the closed-loop test files (imported there; one instance per module).
+@pytest.fixture(scope="module")
+def planner():
+    return moving_planner(advance=0.2, lift=0.1)
+
+
+@pytest.fixture(scope="module")
+def garments():
+    return two_tshirts()
+
+
+@pytest.fixture(scope="module")
+def stages():
+    # One two-gripper stage keeps compile time small.
+    return bottom_up_stage()

@@ -7,26 +7,10 @@ import jax
 import numpy as np
 import pytest
 
-from loop_models import LOOP, N, bottom_up_stage, moving_planner, two_tshirts
+from loop_models import LOOP, N, garments, planner, stages  # noqa: F401 (module fixtures)
 from mfjax import sim
 from mfjax.control import episode
 from mfjax.folding import FoldTiming
-
-
-@pytest.fixture(scope="module")
-def planner():
-    return moving_planner(advance=0.2, lift=0.1)
-
-
-@pytest.fixture(scope="module")
-def garments():
-    return two_tshirts()
-
-
-@pytest.fixture(scope="module")
-def stages():
-    # One two-gripper stage keeps compile time small.
-    return bottom_up_stage()
 
 
 @pytest.fixture(scope="module")

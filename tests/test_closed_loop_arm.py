@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from loop_models import N, bottom_up_stage, moving_planner, two_tshirts
+from loop_models import N, garments, moving_planner, stages  # noqa: F401 (module fixtures)
 from mfjax import robot, sim
 from mfjax.control import episode
 from mfjax.control.closed_loop import LoopConfig
@@ -24,17 +24,6 @@ FRAME_DT = ARM.steps_per_frame / 60.0
 @pytest.fixture(scope="module")
 def planner():
     return moving_planner(advance=0.5, lift=0.25)
-
-
-@pytest.fixture(scope="module")
-def garments():
-    return two_tshirts()
-
-
-@pytest.fixture(scope="module")
-def stages():
-    # One two-gripper stage keeps compile time small.
-    return bottom_up_stage()
 
 
 @pytest.fixture(scope="module")

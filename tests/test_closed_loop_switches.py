@@ -5,24 +5,9 @@ per run; tests/test_closed_loop.py has the loop's mechanics)."""
 import numpy as np
 import pytest
 
-from loop_models import LOOP, bottom_up_stage, moving_planner, two_tshirts
+from loop_models import LOOP, garments, planner, stages  # noqa: F401 (module fixtures)
 from mfjax.control import episode
 from mfjax.control.closed_loop import LoopConfig
-
-
-@pytest.fixture(scope="module")
-def planner():
-    return moving_planner(advance=0.2, lift=0.1)
-
-
-@pytest.fixture(scope="module")
-def garments():
-    return two_tshirts()
-
-
-@pytest.fixture(scope="module")
-def stages():
-    return bottom_up_stage()
 
 
 @pytest.fixture(scope="module")
