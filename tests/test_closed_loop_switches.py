@@ -98,6 +98,28 @@ def test_replan_tolerance_keeps_a_followed_plan_and_replans_a_left_one(planner, 
     np.testing.assert_allclose(never, open_loop, atol=1e-5)
     assert np.abs(open_loop - default).max() > 1e-3  # the two behaviours differ
     for bad in (dict(replan_tolerance=-0.1), dict(replan_tolerance=0.05, mode="open_loop"),
-                dict(replan_tolerance=0.05, observe="camera")):
+                dict(replan_tolerance=0.05, observe="camera"), dict(replan_tolerance=(0.1, -1.0)),
+                dict(replan_tolerance=())):
         with pytest.raises(ValueError, match="replan_tolerance"):
             LOOP.replace(**bad).validate()
+    with pytest.raises(ValueError, match="2 per-stage values for 1 stages"):
+        run(LOOP.replace(replan_tolerance=(1e3, 0.0)))
+
+
+def test_per_stage_tolerances_go_to_their_stages(planner, garments, stages, alone):
+    """replan_tolerance=(a, b): the first of two stages keeps its plan as the open loop
+    does when a is huge and re-plans as the default loop does when a is tiny, whatever b
+    is (a stage's first frames do not depend on the stages after it)."""
+    one = garments[:1]
+    two = episode.StagePlan(stages.task_ids * 2, np.concatenate([stages.embeddings] * 2),
+                            stages.grippers * 2, stages.scores * 2)
+    per = LOOP.frames_per_stage
+    v = one[0].num_vertices
+    open_loop = episode.run_closed_loop(planner, one, stages, seed=0,
+                                        config=LOOP.replace(mode="open_loop"))["frames"][0, :, :v]
+    for tol, want in (((1e-9, 1e3), alone["frames"][0, :, :v]), ((1e3, 1e-9), open_loop)):
+        out = episode.run_closed_loop(planner, one, two, seed=0,
+                                      config=LOOP.replace(replan_tolerance=tol))
+        assert out["frames"].shape[1] == 2 * per
+        np.testing.assert_allclose(out["frames"][0, :per, :v], want, atol=1e-5, err_msg=str(tol))
+        assert np.all(np.isfinite(out["frames"][0, per:, :v]))

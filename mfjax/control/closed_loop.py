@@ -114,7 +114,11 @@ class LoopConfig:
       0 (re-plan always) 0.91 / 0.84, 0.05 m 1.00 / 0.75, 1000 m (keep the first plan
       while it lasts) 1.00 / 0.69: the first plan from the flat garment folds in-range
       shapes better unchanged, re-plans rescue out-of-range ones; no tolerance beat
-      re-planning always on both, so it is off.
+      re-planning always on both, so it is off. A tuple gives one tolerance per stage
+      (its length the stage count; 0 for a stage that re-plans every segment). Session
+      20, same draw: 0.02 m 0.88 / 0.75; pants' leg fold kept and its bottom-up fold
+      re-planned, (1000, 0), 0.94 / 0.69; the other way round, (0, 1000), 0.81 / 0.88:
+      re-planning the leg fold is what zero-shot pants need.
     record_plans: keep each stage's first plan (the CVAE's trajectory from the stage's
       first observation) in `LoopTrace.plans` (off by default: the trace stays small and
       the default loop compiles as before).
@@ -135,7 +139,7 @@ class LoopConfig:
     grasp_stack: bool | str = struct.field(pytree_node=False, default=False)
     contact_primary_motion: float = struct.field(pytree_node=False, default=0.5)
     finish_plan: bool = struct.field(pytree_node=False, default=False)
-    replan_tolerance: float = struct.field(pytree_node=False, default=0.0)
+    replan_tolerance: float | tuple[float, ...] = struct.field(pytree_node=False, default=0.0)
 
     def validate(self) -> "LoopConfig":
         if self.mode not in MODES:
@@ -153,15 +157,32 @@ class LoopConfig:
                              f"got {self.grasp_stack!r}")
         if not 0.0 <= self.contact_primary_motion < 1.0:
             raise ValueError(f"contact_primary_motion must be in [0, 1), got {self.contact_primary_motion}")
-        if not self.replan_tolerance >= 0.0:
-            raise ValueError(f"replan_tolerance must be >= 0 (metres), got {self.replan_tolerance}")
-        if self.replan_tolerance > 0.0 and (self.mode != "full" or self.observe != "vertices"
-                                            or self.finish_plan):
+        tolerances = np.atleast_1d(np.asarray(self.replan_tolerance, np.float64))
+        if tolerances.ndim != 1 or not tolerances.size or not np.all(tolerances >= 0.0):
+            raise ValueError(f"replan_tolerance must be >= 0 (metres; one number, or one per "
+                             f"stage), got {self.replan_tolerance}")
+        if self.tolerance_on and (self.mode != "full" or self.observe != "vertices"
+                                  or self.finish_plan):
             raise ValueError('replan_tolerance needs mode="full", observe="vertices" and no '
                              "finish_plan (it compares the cloud with the plan point by point)")
         if self.max_replans < 1 or self.settle_frames < 0 or self.steps_per_frame < 1:
             raise ValueError("max_replans >= 1, settle_frames >= 0, steps_per_frame >= 1")
         return self
+
+    @property
+    def tolerance_on(self) -> bool:
+        """Whether any stage keeps a followed plan (`replan_tolerance` above 0)."""
+        return bool(np.any(np.asarray(self.replan_tolerance) > 0.0))
+
+    def stage_tolerances(self, num_stages: int) -> np.ndarray:
+        """float32 [num_stages]: each stage's replan_tolerance."""
+        tol = np.asarray(self.replan_tolerance, np.float32)
+        if tol.ndim == 0:
+            return np.full(num_stages, tol, np.float32)
+        if tol.shape != (num_stages,):
+            raise ValueError(f"replan_tolerance has {tol.size} per-stage values for "
+                             f"{num_stages} stages")
+        return tol
 
     @property
     def frames_per_stage(self) -> int:
@@ -294,6 +315,7 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
     if lower_flags.shape != (len(stage_grippers),):
         raise ValueError(f"fold_closed_loop: {len(stage_grippers)} stage gripper counts but "
                          f"stage_lower_half of shape {lower_flags.shape}")
+    tolerances = jnp.asarray(config.stage_tolerances(len(stage_grippers)))
     if config.grasp_stack == "bottom_up":
         stack_flags = lower_flags
     else:
@@ -304,7 +326,7 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
         `stack_grasp`) is a traced flag, so consecutive stages of one gripper count are
         one `scan` and compile once, not once per stage."""
         state, key, q_arm = carry
-        emb, lower_half, stack_grasp = stage_in
+        emb, lower_half, stack_grasp, tolerance = stage_in
         key, k_stage = jax.random.split(key)
 
         def one_plan(carry, r):
@@ -335,11 +357,11 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
             window = lambda plan, t: plan[jnp.clip(t + jnp.arange(1, k + 1), 0, last_frame)]
             motion = jnp.max(jnp.linalg.norm(traj[-1] - traj[0], axis=-1))  # the new plan's
             keep = jnp.asarray(False)  # go on with the current plan, not the new one
-            if config.replan_tolerance > 0:
+            if config.tolerance_on:
                 # Keep executing the current plan while the garment follows it.
                 expected = cur_traj[jnp.clip(plan_t, 0, last_frame)]
                 dev = jnp.mean(jnp.linalg.norm(pts - expected, axis=-1))
-                keep = (r > 0) & (plan_t < last_frame) & (dev <= config.replan_tolerance)
+                keep = (r > 0) & (plan_t < last_frame) & (dev <= tolerance)
                 traj = jnp.where(keep, cur_traj, traj)
                 t0 = jnp.where(keep, plan_t, 0)
                 cur_traj, plan_t = traj, t0 + k
@@ -349,7 +371,7 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
                 # Execute the one plan made at the stage's start, segment after segment.
                 seg = window(first_traj, r * k)  # [k, N, 3]
                 goal = seg[-1]
-            elif config.replan_tolerance > 0:
+            elif config.tolerance_on:
                 seg = window(traj, t0)
                 goal = seg[-1]
             else:
@@ -478,7 +500,7 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
     outs, a = [], 0
     for num_grippers, run in itertools.groupby(stage_grippers):
         b = a + len(list(run))
-        xs = (stage_embeddings[a:b], lower_flags[a:b], stack_flags[a:b])
+        xs = (stage_embeddings[a:b], lower_flags[a:b], stack_flags[a:b], tolerances[a:b])
         carry, out = jax.lax.scan(functools.partial(run_stage, int(num_grippers)), carry, xs)
         outs.append(out)
         a = b
