@@ -99,7 +99,7 @@ def test_replan_tolerance_keeps_a_followed_plan_and_replans_a_left_one(planner, 
     assert np.abs(open_loop - default).max() > 1e-3  # the two behaviours differ
     for bad in (dict(replan_tolerance=-0.1), dict(replan_tolerance=0.05, mode="open_loop"),
                 dict(replan_tolerance=0.05, observe="camera"), dict(replan_tolerance=(0.1, -1.0)),
-                dict(replan_tolerance=())):
+                dict(replan_tolerance=()), dict(replan_tolerance=[0.1])):
         with pytest.raises(ValueError, match="replan_tolerance"):
             LOOP.replace(**bad).validate()
     with pytest.raises(ValueError, match="2 per-stage values for 1 stages"):

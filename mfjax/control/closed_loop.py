@@ -157,6 +157,9 @@ class LoopConfig:
                              f"got {self.grasp_stack!r}")
         if not 0.0 <= self.contact_primary_motion < 1.0:
             raise ValueError(f"contact_primary_motion must be in [0, 1), got {self.contact_primary_motion}")
+        if isinstance(self.replan_tolerance, (list, np.ndarray)):  # the config is a cache key
+            raise ValueError(f"replan_tolerance must be a number or a tuple (hashable), got "
+                             f"{type(self.replan_tolerance).__name__}")
         tolerances = np.atleast_1d(np.asarray(self.replan_tolerance, np.float64))
         if tolerances.ndim != 1 or not tolerances.size or not np.all(tolerances >= 0.0):
             raise ValueError(f"replan_tolerance must be >= 0 (metres; one number, or one per "
