@@ -287,16 +287,17 @@ def test_motion_weighted_mse_against_numpy():
     text, key = jnp.ones(TINY.text_dim), jax.random.key(2)
     pn, _, scale = normalize(traj[0])
     target = np.asarray((traj[1:] - traj[0][None]) / scale)
-    pred = np.asarray(model.apply(params, pn, jnp.asarray(target), text, key)[0])
-    plain = cvae.sample_loss(params, model, cvae.TrainConfig(), traj, text, key)["mse"]
+    # (jitted: op-by-op dispatch of the model costs tens of seconds on the CPU)
+    pred = np.asarray(jax.jit(model.apply)(params, pn, jnp.asarray(target), text, key)[0])
+    loss = lambda tc: jax.jit(lambda p, t, k: cvae.sample_loss(p, model, tc, t, text, k)["mse"])
+    plain = loss(cvae.TrainConfig())(params, traj, key)
     np.testing.assert_allclose(float(plain), np.mean((pred - target) ** 2), rtol=1e-5)
     gamma = 3.0
     moved = np.linalg.norm(target[-1], axis=-1)
     w = 1.0 + gamma * moved / moved.max()
     w = w / w.mean()
     want = np.mean((pred - target) ** 2 * w[None, :, None])
-    got = cvae.sample_loss(params, model, cvae.TrainConfig(motion_weight=gamma), traj, text,
-                           key)["mse"]
+    got = loss(cvae.TrainConfig(motion_weight=gamma))(params, traj, key)
     np.testing.assert_allclose(float(got), want, rtol=1e-5)
     assert not np.isclose(float(got), float(plain), rtol=1e-3)
 
