@@ -94,6 +94,10 @@ def test_replan_tolerance_keeps_a_followed_plan_and_replans_a_left_one(planner, 
     always = run(LOOP.replace(replan_tolerance=1e-9))["final"][0, :v]
     np.testing.assert_allclose(always, default, atol=1e-5)
     never = run(LOOP.replace(replan_tolerance=1e3))["final"][0, :v]
+    # The tolerance's value is an input of the compiled loop: both ran one compilation.
+    fn = episode._loop_fn(tuple(stages.grippers),
+                          episode._program_config(LOOP.replace(replan_tolerance=1e3)))
+    assert fn._cache_size() == 1
     open_loop = run(LOOP.replace(mode="open_loop"))["final"][0, :v]
     np.testing.assert_allclose(never, open_loop, atol=1e-5)
     assert np.abs(open_loop - default).max() > 1e-3  # the two behaviours differ

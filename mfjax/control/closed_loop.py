@@ -278,7 +278,7 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
                      point_ids, stage_embeddings, stage_grippers: Sequence[int], key,
                      config: LoopConfig = LoopConfig(),
                      stage_lower_half: Sequence[bool] | None = None,
-                     arm_setup=None, camera=None):
+                     arm_setup=None, camera=None, stage_tolerances=None):
     """Folds one garment through its stages in closed loop.
 
     Args:
@@ -295,6 +295,9 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
         rule for bottom-up folds). Default: the two-gripper stages.
       arm_setup: `robot.ArmSetup` of this garment (robot="arm"; gripper g = arm g).
       camera: `perception.Camera` (observe="camera"; point_ids then only sets N).
+      stage_tolerances: float [S] (may be traced), each stage's replan tolerance in place
+        of `config.replan_tolerance`'s values, which then only say whether the tolerance
+        is on; so loops that differ only in tolerance values share one compilation.
     Returns:
       (final ClothState, LoopTrace).
     """
@@ -318,7 +321,13 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
     if lower_flags.shape != (len(stage_grippers),):
         raise ValueError(f"fold_closed_loop: {len(stage_grippers)} stage gripper counts but "
                          f"stage_lower_half of shape {lower_flags.shape}")
-    tolerances = jnp.asarray(config.stage_tolerances(len(stage_grippers)))
+    if stage_tolerances is None:
+        tolerances = jnp.asarray(config.stage_tolerances(len(stage_grippers)))
+    else:
+        tolerances = jnp.asarray(stage_tolerances, jnp.float32)
+        if tolerances.shape != (len(stage_grippers),):
+            raise ValueError(f"fold_closed_loop: {len(stage_grippers)} stages but "
+                             f"stage_tolerances of shape {tolerances.shape}")
     if config.grasp_stack == "bottom_up":
         stack_flags = lower_flags
     else:

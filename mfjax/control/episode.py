@@ -91,13 +91,21 @@ def observation_ids(num_vertices: int, num_points: int, seed: int) -> np.ndarray
 
 @functools.lru_cache(maxsize=None)
 def _loop_fn(stage_grippers: tuple[int, ...], config: LoopConfig):
-    """The batched loop `fn(planner, model, state, point_ids, emb, lower_half, keys)`;
-    `lower_half` (bool [S]) is an argument, so stage plans that differ only in which
-    stages are bottom-up share one compilation."""
-    def one(planner, model, state, point_ids, emb, lower_half, key):
+    """The batched loop `fn(planner, model, state, point_ids, emb, lower_half, keys,
+    tolerances)`; `lower_half` (bool [S]) and `tolerances` (float32 [S], each stage's
+    replan tolerance) are arguments, so stage plans that differ only in which stages are
+    bottom-up, or configs only in tolerance values (`_program_config`), share one
+    compilation."""
+    def one(planner, model, state, point_ids, emb, lower_half, key, tolerances):
         return fold_closed_loop(planner, model, state, point_ids, emb, stage_grippers, key,
-                                config, lower_half)
-    return jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0, None, None, 0)))
+                                config, lower_half, stage_tolerances=tolerances)
+    return jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0, None, None, 0, None)))
+
+
+def _program_config(config: LoopConfig) -> LoopConfig:
+    """`config` as the key of its compiled loop: the tolerance's values go in as an
+    argument, so only whether it is on stays in the key."""
+    return config.replace(replan_tolerance=1.0 if config.tolerance_on else 0.0)
 
 
 @functools.lru_cache(maxsize=None)
@@ -206,9 +214,11 @@ def run_closed_loop(planner: Planner, garments: Sequence, stages: StagePlan, see
     extra = {}
     lower_half = jnp.asarray(stages.lower_half, bool)
     if config.robot == "floating" and config.observe == "vertices":
-        fn = _loop_fn(tuple(stages.grippers), config)
+        config.validate()  # (the compiled loop's key no longer holds the tolerance's values)
+        tolerances = jnp.asarray(config.stage_tolerances(len(stages.grippers)))
+        fn = _loop_fn(tuple(stages.grippers), _program_config(config))
         final, trace = fn(planner, model, state, jnp.asarray(ids), jnp.asarray(stages.embeddings),
-                          lower_half, keys)
+                          lower_half, keys, tolerances)
     else:
         config, mounts, q_park, camera = hardware_inputs(garments, config, mounts)
         fn = _hardware_loop_fn(tuple(stages.grippers), config)
