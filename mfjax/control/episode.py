@@ -118,15 +118,18 @@ def default_arm():
 @functools.lru_cache(maxsize=None)
 def _hardware_loop_fn(stage_grippers: tuple[int, ...], config: LoopConfig):
     """`_loop_fn` with the arms (mounts, q_park batched) and/or the camera (shared):
-    `fn(planner, model, state, point_ids, emb, lower_half, keys, mounts, q_park, camera)`."""
-    def one(planner, model, state, point_ids, emb, lower_half, key, mounts, q_park, camera):
+    `fn(planner, model, state, point_ids, emb, lower_half, keys, tolerances, mounts,
+    q_park, camera)`."""
+    def one(planner, model, state, point_ids, emb, lower_half, key, tolerances, mounts,
+            q_park, camera):
         setup = None
         if config.robot == "arm":
             from mfjax import robot
             setup = robot.ArmSetup(arm=default_arm(), mounts=mounts, q_park=q_park)
         return fold_closed_loop(planner, model, state, point_ids, emb, stage_grippers, key,
-                                config, lower_half, arm_setup=setup, camera=camera)
-    return jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0, None, None, 0, 0, 0, None)))
+                                config, lower_half, arm_setup=setup, camera=camera,
+                                stage_tolerances=tolerances)
+    return jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0, None, None, 0, None, 0, 0, None)))
 
 
 def hardware_inputs(garments: Sequence, config: LoopConfig, mounts=None):
@@ -213,17 +216,17 @@ def run_closed_loop(planner: Planner, garments: Sequence, stages: StagePlan, see
     keys = jnp.stack([jax.random.fold_in(jax.random.PRNGKey(seed), i) for i in range(len(garments))])
     extra = {}
     lower_half = jnp.asarray(stages.lower_half, bool)
+    config.validate()  # (the compiled loop's key no longer holds the tolerance's values)
+    tolerances = jnp.asarray(config.stage_tolerances(len(stages.grippers)))
     if config.robot == "floating" and config.observe == "vertices":
-        config.validate()  # (the compiled loop's key no longer holds the tolerance's values)
-        tolerances = jnp.asarray(config.stage_tolerances(len(stages.grippers)))
         fn = _loop_fn(tuple(stages.grippers), _program_config(config))
         final, trace = fn(planner, model, state, jnp.asarray(ids), jnp.asarray(stages.embeddings),
                           lower_half, keys, tolerances)
     else:
         config, mounts, q_park, camera = hardware_inputs(garments, config, mounts)
-        fn = _hardware_loop_fn(tuple(stages.grippers), config)
+        fn = _hardware_loop_fn(tuple(stages.grippers), _program_config(config))
         final, trace = fn(planner, model, state, jnp.asarray(ids), jnp.asarray(stages.embeddings),
-                          lower_half, keys, mounts, q_park, camera)
+                          lower_half, keys, tolerances, mounts, q_park, camera)
         if mounts is not None:
             extra["mounts"] = jax.tree.map(np.asarray, mounts)
     return {"final": np.asarray(final.positions), "counts": np.array([g.num_vertices for g in garments]),
