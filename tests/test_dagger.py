@@ -30,7 +30,7 @@ class HashEncoder:
 @pytest.fixture(scope="module")
 def setup():
     planner = moving_planner(advance=0.2, lift=0.1)
-    garments = sample_garments(5, "pants", 2, resolution=300)
+    garments = sample_garments(5, "pants", 2, resolution=200)
     rel = dagger.relabel_stage(planner, garments, 1, seed=3, config=LOOP, encoder=HashEncoder(),
                                round_to=None)
     return planner, garments, rel
