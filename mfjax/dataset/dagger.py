@@ -20,8 +20,12 @@ from typing import Any, Sequence
 
 import numpy as np
 
-DAGGER_ID_BASE = 10_000_000  # garment ids above the generator's (CATEGORY_ID_BASE * 4)
-MAX_SEEDS = 1000  # garment ids: DAGGER_ID_BASE + CATEGORY_ID_BASE * category + index
+# Garment ids: DAGGER_ID_BASE + CATEGORY_STRIDE * category + SEED_STRIDE * seed + index,
+# above the generator's (below CATEGORY_ID_BASE * 4) and within int32.
+DAGGER_ID_BASE = 10_000_000
+CATEGORY_STRIDE = 100_000_000
+SEED_STRIDE = 100_000  # garments per seed at most
+MAX_SEEDS = 1000
 
 
 def relabel_stage(planner, garments: Sequence, stage: int, seed: int,
@@ -83,13 +87,11 @@ def relabel_stage(planner, garments: Sequence, stage: int, seed: int,
 def garment_ids(category: str, seed: int, n: int) -> np.ndarray:
     """int32 [n]: the relabelled records' garment ids (distinct from the generator's and
     between seeds below MAX_SEEDS; the train/test split follows from them)."""
-    from mfjax.folding.generate import CATEGORY_ID_BASE
     from mfjax.garments.garment import CATEGORIES
-    per_seed = CATEGORY_ID_BASE // MAX_SEEDS
-    if not 0 <= seed < MAX_SEEDS or n > per_seed:
+    if not 0 <= seed < MAX_SEEDS or n > SEED_STRIDE:
         raise ValueError(f"garment_ids: seed must be in 0..{MAX_SEEDS - 1} and at most "
-                         f"{per_seed} garments per seed, got seed {seed}, {n} garments")
-    base = DAGGER_ID_BASE + CATEGORY_ID_BASE * CATEGORIES.index(category) + per_seed * seed
+                         f"{SEED_STRIDE} garments per seed, got seed {seed}, {n} garments")
+    base = DAGGER_ID_BASE + CATEGORY_STRIDE * CATEGORIES.index(category) + SEED_STRIDE * seed
     return (base + np.arange(n)).astype(np.int32)
 
 
