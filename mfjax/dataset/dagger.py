@@ -118,7 +118,7 @@ def stage_records(garments: Sequence, relabelled: dict[str, Any], seed: int, num
     tid = r["task_id"]
     stage = r["task_ids"].index(tid)
     last = stage == len(r["task_ids"]) - 1
-    rng = np.random.default_rng([seed, 7])
+    rng = np.random.default_rng([seed, 7, index_offset])  # (each batch its own texts)
     records = []
     stats = {"garments": len(garments), "records": 0, "success": 0, "dropped_nonfinite": 0,
              "dropped_failed": 0}
