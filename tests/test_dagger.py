@@ -70,7 +70,7 @@ def test_records_read_back_and_keep_only_finished_folds(setup, tmp_path):
     ids = dagger.garment_ids("pants", 3, len(garments))
     n = planner.cvae_config.num_points
     kept, stats = dagger.stage_records(garments, rel, 3, n, ids)
-    every, stats_all = dagger.stage_records(garments, rel, 3, n, ids, keep_failed=True)
+    every, _ = dagger.stage_records(garments, rel, 3, n, ids, keep_failed=True)
     ok = [bool(metrics.success("pants", g.vertices, rel["final"][b, :g.num_vertices]))
           for b, g in enumerate(garments)]
     assert stats["success"] == sum(ok) and len(kept) == sum(ok) and len(every) == len(garments)
@@ -81,8 +81,8 @@ def test_records_read_back_and_keep_only_finished_folds(setup, tmp_path):
     ds = TrajectoryDataset(str(tmp_path), split="all")
     assert len(ds) == len(garments)
     phrasings = set(all_phrasings("pants/bottom-up", "seen"))
-    for i, (b, g) in enumerate(zip(range(len(garments)), garments)):
-        r = ds.get(i)
+    for b, g in enumerate(garments):
+        r = ds.get(b)
         assert r["task_id"] == "pants/bottom-up" and int(r["stage"]) == 1
         assert r["text"] in phrasings
         assert int(r["garment_id"]) == ids[b] and bool(r["success"]) == ok[b]

@@ -185,6 +185,18 @@ def _start_positions(garments: Sequence, start_positions, rest: np.ndarray) -> n
     return out
 
 
+def start_batch(garments: Sequence, sim_params: sim.SimParams | None = None,
+                start_positions=None, round_to: int | None = None):
+    """(model, state) of a padded batch of garments at rest at their rest shape, or at
+    `start_positions` (as `run_closed_loop` takes them), after the collision separation
+    every fold starts with (`SEPARATE_ITERATIONS` position-only projections)."""
+    model, _ = sim.build_batch(list(garments), sim_params or sim.SimParams(), round_to=round_to)
+    x = model.rest_positions if start_positions is None else jnp.asarray(
+        _start_positions(garments, start_positions, np.asarray(model.rest_positions)))
+    # Push apart pairs closer than the collision distance first, so the layers do not pop.
+    return model, sim.init_batch(model, x, separate_iterations=SEPARATE_ITERATIONS)
+
+
 def run_closed_loop(planner: Planner, garments: Sequence, stages: StagePlan, seed: int = 0,
                     config: LoopConfig = LoopConfig(), sim_params: sim.SimParams | None = None,
                     mounts=None, start_positions=None, round_to: int | None = None):
@@ -205,11 +217,7 @@ def run_closed_loop(planner: Planner, garments: Sequence, stages: StagePlan, see
     config.robot="arm" / observe="camera"), `error_bits` [B], `point_ids` int32 [B, N]
     (the observed vertex ids); with the arms also `mounts` (robot.Mount, [B, 2] bases).
     """
-    model, _ = sim.build_batch(list(garments), sim_params or sim.SimParams(), round_to=round_to)
-    x = model.rest_positions if start_positions is None else jnp.asarray(
-        _start_positions(garments, start_positions, np.asarray(model.rest_positions)))
-    # Push apart pairs closer than the collision distance first, so the layers do not pop.
-    state = sim.init_batch(model, x, separate_iterations=SEPARATE_ITERATIONS)
+    model, state = start_batch(garments, sim_params, start_positions, round_to)
     n = planner.cvae_config.num_points
     ids = np.stack([observation_ids(g.num_vertices, n, seed + i) for i, g in enumerate(garments)])
     # Garment i's key depends on (seed, i) only, so a garment folds the same alone or in a batch.

@@ -48,7 +48,6 @@ def relabel_stage(planner, garments: Sequence, stage: int, seed: int,
       collision separation), `grasp_paths` [B, 2, F + 1, 3], `grasp_vertex_ids` [B, 2, K],
       `active` bool [B, 2], `final` [B, V_cap, 3], `error_bits` int [B].
     """
-    from mfjax import sim
     from mfjax.control import episode
     from mfjax.control.closed_loop import LoopConfig
     from mfjax.folding import program
@@ -71,9 +70,7 @@ def relabel_stage(planner, garments: Sequence, stage: int, seed: int,
     loop = episode.run_closed_loop(planner, garments, lead, seed=seed, config=config,
                                    round_to=round_to)
     start = loop["final"]
-    model, _ = sim.build_batch(garments, sim.SimParams(), round_to=round_to)
-    x = episode._start_positions(garments, start, np.asarray(model.rest_positions))
-    state = sim.init_batch(model, x, separate_iterations=program.SEPARATE_ITERATIONS)
+    model, state = episode.start_batch(garments, start_positions=start, round_to=round_to)
     side = split_task_id(tasks[stage])[1]
     final, res, _ = program.fold_stage_batch(model, state, program.keypoint_arrays(garments),
                                              category, side)
