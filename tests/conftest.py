@@ -2,7 +2,7 @@
 
 Most of the suite's time is XLA compiling small programs on the CPU (one no-sleeve
 closed loop at 300 vertices: 19 s of XLA compilation and 8 s of tracing against about 8 s
-of running). Two settings cut it; the programs stay the same, their rounding not quite:
+of running). Three settings cut it; the programs stay the same, their rounding not quite:
 
 - LLVM's backend optimisation at level 0 (`--xla_backend_optimization_level=0`): the
   generated CPU code is slower, which the suite's small garments barely notice (the one
@@ -12,20 +12,24 @@ of running). Two settings cut it; the programs stay the same, their rounding not
   small training run. So a test that compares numbers with a subprocess passes these
   flags on (XLA_FLAGS is appended to, not replaced), and a reference value the tests
   compare with must hold under both levels (they do, with the shipped tolerances).
+- XLA:CPU's older loop emitters for fusions (`--xla_cpu_use_fusion_emitters=false`) in
+  place of the MLIR fusion emitters: a fifth less backend compile time (the small test
+  loop's XLA compilation 23.8 -> 18.3 s; `evaluate --quick`'s fixture 195 -> 157 s, both
+  on the 2-core CPU), with its own rounding again.
 - JAX's persistent compilation cache, one directory shared by the xdist workers: a
   program that several test files compile (the same closed loop, the same oracle) is
   compiled once. It lives in `.pytest_cache/`, so a second local run reuses it; a clean
   clone (CI) starts empty. The cache is keyed by the program, JAX's version and the flags.
 
-`MFJAX_TEST_FAST_COMPILE=0` turns both off (for timing tests against a normal build).
+`MFJAX_TEST_FAST_COMPILE=0` turns all three off (for timing tests against a normal build).
 """
 
 import os
 
 if os.environ.get("MFJAX_TEST_FAST_COMPILE", "1") != "0":
-    flag = "--xla_backend_optimization_level=0"
-    if flag not in os.environ.get("XLA_FLAGS", ""):
-        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + flag).strip()
+    for flag in ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false"):
+        if flag.split("=")[0] not in os.environ.get("XLA_FLAGS", ""):
+            os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + flag).strip()
     import jax
 
     _cache = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),

@@ -422,3 +422,24 @@ def test_validate_catches_full_resolution_inconsistency(tmp_path, records):
     open(os.path.join(root, "manifest.json"), "wb").write(fmt.canonical_json(man))
     problems = validate_dataset(root)
     assert len(problems) == 1 and "differs from full_trajectory" in problems[0] and "[2]" in problems[0], problems
+
+
+def test_stage_record_masks_padding_and_passes_the_format_check():
+    """stage_record: grasp ids outside [0, V) become -1, an inactive gripper's path 0, and
+    the record passes check_record with the dims it implies."""
+    rng = np.random.default_rng(0)
+    F, N, K, V = 3, 5, 4, 10
+    gids = np.array([[0, 9, 10, -1], [3, 4, 5, 6]])
+    paths = rng.normal(size=(2, F, 3))
+    rec = fmt.stage_record(trajectory=rng.normal(size=(F, N, 3)), vertex_ids=np.arange(N),
+                           grasp_vertex_ids=gids, grasp_paths=paths,
+                           grasp_active=np.array([True, False]), num_vertices=V, garment_id=7,
+                           stage=1, success=True, params=np.ones(3), category="pants",
+                           task_id="pants/left", text="fold the left leg")
+    np.testing.assert_array_equal(rec["grasp_vertex_ids"], [[0, 9, -1, -1], [3, 4, 5, 6]])
+    np.testing.assert_array_equal(rec["grasp_paths"][0], paths[0].astype(np.float32))
+    assert np.all(rec["grasp_paths"][1] == 0.0)
+    dims = fmt.infer_dims(rec)
+    assert (dims["F"], dims["N"], dims["K"]) == (F, N, K)
+    out = fmt.check_record(rec, dims)
+    assert out["garment_id"].dtype == np.int32 and out["trajectory"].dtype == np.float32

@@ -79,8 +79,12 @@ def test_sleeve_fold_ends_on_top_of_torso(tshirt, solver):
   # (The fold is 4 layers >= a collision distance apart, plus the crease: measured max z
   # 7.1 cm with Gauss-Seidel, whose stiffer crease stands higher; 5.3 cm with Jacobi.)
   assert x[:, 2].min() >= 0.0 and x[:, 2].max() < 5 * float(params.collision_distance)
+  # Half a second after release a few vertices still slide off the fold's crease (about
+  # 1 cm per recorded frame at the fastest): measured max speed 0.32-0.67 m/s over start
+  # perturbations of 1e-6 m and three XLA builds (-O2, -O0, -O0 with the loop emitters),
+  # mean 0.007-0.015 m/s. The bounds: settled on the whole, and no vertex near the clamp.
   speed = np.linalg.norm(np.asarray(s.velocities)[: g.num_vertices], axis=1)
-  assert speed.mean() < 0.03 and speed.max() < 0.6
+  assert speed.mean() < 0.03 and speed.max() < 1.0
 
 
 @pytest.mark.parametrize("solver", ["gauss_seidel"])

@@ -108,6 +108,7 @@ def stage_records(garments: Sequence, relabelled: dict[str, Any], seed: int, num
     """
     from mfjax import metrics
     from mfjax.control import episode
+    from mfjax.dataset import format as fmt
     from mfjax.garments.outline import NUM_PARAMS
     from mfjax.language import sample_instruction
 
@@ -132,21 +133,11 @@ def stage_records(garments: Sequence, relabelled: dict[str, Any], seed: int, num
             stats["dropped_failed"] += 1
             continue
         pts = episode.observation_ids(v, num_points, seed * 100_000 + index_offset + b)
-        gids = r["grasp_vertex_ids"][b]
-        active = r["active"][b]
-        records.append({
-            "trajectory": frames[:, pts].astype(np.float32),
-            "vertex_ids": pts,
-            "grasp_vertex_ids": np.where((gids >= 0) & (gids < v), gids, -1).astype(np.int32),
-            "grasp_paths": np.where(active[:, None, None], r["grasp_paths"][b], 0.0).astype(np.float32),
-            "grasp_active": active,
-            "garment_id": np.int32(ids[b]),
-            "stage": np.int32(stage),
-            "success": np.bool_(ok),
-            "params": np.asarray(g.params["vector"], np.float32).reshape(NUM_PARAMS),
-            "category": g.category,
-            "task_id": tid,
-            "text": text,
-        })
+        records.append(fmt.stage_record(
+            trajectory=frames[:, pts], vertex_ids=pts, grasp_vertex_ids=r["grasp_vertex_ids"][b],
+            grasp_paths=r["grasp_paths"][b], grasp_active=r["active"][b], num_vertices=v,
+            garment_id=ids[b], stage=stage, success=ok,
+            params=np.reshape(g.params["vector"], NUM_PARAMS), category=g.category,
+            task_id=tid, text=text))
     stats["records"] = len(records)
     return records, stats

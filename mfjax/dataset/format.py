@@ -190,6 +190,39 @@ def infer_dims(record: dict[str, Any]) -> dict[str, int]:
     return dims
 
 
+def stage_record(*, trajectory, vertex_ids, grasp_vertex_ids, grasp_paths, grasp_active,
+                 num_vertices: int, garment_id: int, stage: int, success: bool, params,
+                 category: str, task_id: str, text: str) -> dict[str, Any]:
+    """One record of a folded stage, from a folding program's outputs for one garment.
+
+    Args:
+      trajectory: [F, N, 3] the observed points' positions.
+      vertex_ids: [N] their mesh vertex ids.
+      grasp_vertex_ids: [G, K] the ids each gripper holds; ids outside [0, num_vertices)
+        (the program's padding) become -1.
+      grasp_paths: [G, F, 3]; an inactive gripper's path becomes 0.
+      grasp_active: [G] bool.
+      params: [P] the garment's parameter vector.
+    Returns the record's fields (cast to the format's dtypes; `check_record` validates).
+    """
+    gids = np.asarray(grasp_vertex_ids)
+    active = np.asarray(grasp_active, bool)
+    return {
+        "trajectory": np.asarray(trajectory, np.float32),
+        "vertex_ids": np.asarray(vertex_ids, np.int32),
+        "grasp_vertex_ids": np.where((gids >= 0) & (gids < num_vertices), gids, -1).astype(np.int32),
+        "grasp_paths": np.where(active[:, None, None], grasp_paths, 0.0).astype(np.float32),
+        "grasp_active": active,
+        "garment_id": np.int32(garment_id),
+        "stage": np.int32(stage),
+        "success": np.bool_(success),
+        "params": np.asarray(params, np.float32),
+        "category": category,
+        "task_id": task_id,
+        "text": text,
+    }
+
+
 def check_record(record: dict[str, Any], dims: dict[str, int], where: str = "record") -> dict[str, Any]:
     """Validate one input record against `dims`; return it with arrays cast to the format dtypes.
 

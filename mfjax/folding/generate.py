@@ -495,6 +495,7 @@ def shard_records(config: GenConfig, prep: PreparedShard, out: ShardOutput):
       (records: list of dicts of `mfjax.dataset.format` fields,
        stats: dict with counts "records", "success", "unstable", "dropped_nonfinite").
     """
+    from mfjax.dataset import format as fmt
     from mfjax.language import sample_instruction  # only needed when generating
 
     spec = prep.spec
@@ -525,24 +526,12 @@ def shard_records(config: GenConfig, prep: PreparedShard, out: ShardOutput):
                 st = stages[s]
                 tid = task_id(spec.category, side)
                 text = sample_instruction(tid, _rng(config, "text", spec.category, gi, q, s))
-                gids = st["grasp_vertex_ids"][b]
-                active = st["active"][b]
-                records.append({
-                    "trajectory": st["trajectory"][b],
-                    "vertex_ids": prep.point_ids[b],
-                    "grasp_vertex_ids": np.where((gids >= 0) & (gids < v), gids, -1)
-                    .astype(np.int32)[:, :GRASP_CAPACITY],
-                    "grasp_paths": np.where(active[:, None, None], st["grasp_paths"][b], 0.0)
-                    .astype(np.float32),
-                    "grasp_active": active,
-                    "garment_id": np.int32(garment_id(spec.category, gi)),
-                    "stage": np.int32(s),
-                    "success": np.bool_(ok),
-                    "params": pvec,
-                    "category": spec.category,
-                    "task_id": tid,
-                    "text": text,
-                })
+                records.append(fmt.stage_record(
+                    trajectory=st["trajectory"][b], vertex_ids=prep.point_ids[b],
+                    grasp_vertex_ids=st["grasp_vertex_ids"][b][:, :GRASP_CAPACITY],
+                    grasp_paths=st["grasp_paths"][b], grasp_active=st["active"][b],
+                    num_vertices=v, garment_id=garment_id(spec.category, gi), stage=s,
+                    success=ok, params=pvec, category=spec.category, task_id=tid, text=text))
                 if "full_trajectory" in st:
                     records[-1]["full_trajectory"] = st["full_trajectory"][b]
                     records[-1]["num_vertices"] = np.int32(v)
