@@ -149,6 +149,12 @@ def test_hash_pairs_equal_brute_force():
       np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-9)
   short = rule(*batched, 0.012, 0.4, 1)  # too few slots: a different (smaller) sum
   assert int(n_used) > 1 and not np.allclose(np.asarray(short[1]), np.asarray(want[1]))
+  # The CPU's path (a loop over the slots in use, the fast functions above on this
+  # machine): the all-slot sum, and a smaller one when cut short.
+  loop = jax.jit(collision._corrections_used_slots)
+  for a, b in zip(loop(*args, n_used), full1(*args)):
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-9)
+  assert not np.allclose(np.asarray(loop(*args, 1)[1]), np.asarray(full1(*args)[1]))
   assert collision._slot_buckets(16) == (0, 1, 2, 4, 8, 16)
   assert collision._slot_buckets(48) == (0, 1, 2, 4, 8, 16, 32, 48)
   loss = lambda f: lambda y: jnp.sum(f(y, *args[1:])[0] ** 2)
