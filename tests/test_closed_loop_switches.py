@@ -31,6 +31,11 @@ def test_grasp_stack_bottom_up_pinches_only_bottom_up_stages(planner, garments, 
     assert all(np.all(np.isfinite(f[:v])) for f in finals.values())
     np.testing.assert_array_equal(finals["bottom", "bottom_up"], finals["bottom", True])
     np.testing.assert_array_equal(finals["side", "bottom_up"], finals["side", False])
+    # Which stages pinch is an input of the compiled loop: True and "bottom_up" ran one
+    # compilation.
+    fn = episode._loop_fn(tuple(stages.grippers),
+                          episode._program_config(LOOP.replace(grasp_stack="bottom_up")))
+    assert fn._cache_size() == 1
     # The pinch changes the fold (`alone`: the bottom-up stage unpinched), so the
     # equalities above say something.
     assert np.abs(finals["bottom", True][:v] - alone["final"][0, :v]).max() > 1e-2

@@ -278,7 +278,8 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
                      point_ids, stage_embeddings, stage_grippers: Sequence[int], key,
                      config: LoopConfig = LoopConfig(),
                      stage_lower_half: Sequence[bool] | None = None,
-                     arm_setup=None, camera=None, stage_tolerances=None):
+                     arm_setup=None, camera=None, stage_tolerances=None,
+                     stage_stack_grasp=None):
     """Folds one garment through its stages in closed loop.
 
     Args:
@@ -298,6 +299,10 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
       stage_tolerances: float [S] (may be traced), each stage's replan tolerance in place
         of `config.replan_tolerance`'s values, which then only say whether the tolerance
         is on; so loops that differ only in tolerance values share one compilation.
+      stage_stack_grasp: bool [S] (may be traced), which stages pinch through the stack
+        when `config.grasp_stack` is on; default: every stage for True, the
+        `stage_lower_half` stages for "bottom_up". So the two settings can share one
+        compilation (`episode` passes the flags).
     Returns:
       (final ClothState, LoopTrace).
     """
@@ -328,7 +333,12 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
         if tolerances.shape != (len(stage_grippers),):
             raise ValueError(f"fold_closed_loop: {len(stage_grippers)} stages but "
                              f"stage_tolerances of shape {tolerances.shape}")
-    if config.grasp_stack == "bottom_up":
+    if stage_stack_grasp is not None:
+        stack_flags = jnp.asarray(stage_stack_grasp, bool)
+        if stack_flags.shape != lower_flags.shape:
+            raise ValueError(f"fold_closed_loop: {len(stage_grippers)} stages but "
+                             f"stage_stack_grasp of shape {stack_flags.shape}")
+    elif config.grasp_stack == "bottom_up":
         stack_flags = lower_flags
     else:
         stack_flags = jnp.full(lower_flags.shape, bool(config.grasp_stack))
