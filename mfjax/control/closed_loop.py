@@ -424,8 +424,9 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
             # Later plans keep the held grasp, so only the first plan's contacts are used:
             # the ensemble runs there alone (r is the scan index, not batched: a real
             # branch under vmap too).
-            c = jax.lax.cond(r == 0, choose, lambda _: jax.tree.map(
-                lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(choose, None)), None)
+            # (Zeros built directly: taking them from choose's shapes traced the ensemble
+            # once more.)
+            c = jax.lax.cond(r == 0, choose, lambda _: contact_sel.no_contacts(pts.dtype), None)
             if arm_mode:
                 # Which arm takes which contact, and the arms' start, at the stage's first
                 # plan only (r is not batched: a real branch under vmap too).

@@ -136,6 +136,14 @@ class Contacts:
     group_mean: jax.Array
 
 
+def no_contacts(dtype=jnp.float32) -> Contacts:
+    """Contacts of two slots, all zero (not valid): the value where no selection runs."""
+    zeros = jnp.zeros((2, 3), dtype)
+    return Contacts(position=zeros, direction=zeros, vertex_index=jnp.zeros(2, jnp.int32),
+                    confidence=jnp.zeros(2, jnp.int32), valid=jnp.zeros(2, bool),
+                    group_mean=zeros)
+
+
 def _num_top(num_points: int, fraction: float) -> int:
     return max(1, min(num_points, int(math.ceil(fraction * num_points))))
 
