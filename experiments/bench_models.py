@@ -65,7 +65,6 @@ def _random_trajectories(r: int, n: int, m: int, seed: int = 0) -> np.ndarray:
 
 
 def bench_cvae_train(args) -> Iterator[dict]:
-    from experiments.train_cvae import PRESETS
     from mfjax.models.trajectory_cvae import num_params
     from mfjax.training import cvae
     for name in args.models:

@@ -39,7 +39,7 @@ import numpy as np
 
 from mfjax.garments.garment import CATEGORIES, KEYPOINTS, Garment
 from mfjax.garments.procedural import DEFAULT_RESOLUTION, DEFAULT_Z_BOTTOM
-from mfjax.garments.topology import boundary_loops, edge_face_counts
+from mfjax.garments.topology import boundary_loops
 
 PLAUSIBLE_EXTENT = (0.15, 3.0)  # metres, largest in-plane extent of a garment
 TYPICAL_EXTENT = {"no-sleeve": 0.75, "short-sleeve": 0.85, "long-sleeve": 1.15, "pants": 0.95}

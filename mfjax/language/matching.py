@@ -182,6 +182,7 @@ def split_steps(text: str) -> list[str]:
     """Splits an instruction into step texts, in the order they are to be done."""
     text = _POLITE_RE.sub("", text.replace("\u2019", "'"))
     pieces, seps, pos = [], [], 0  # seps[i]: the separator before pieces[i]
+    prev = None  # the last separator seen
     for m in _SEPARATOR_RE.finditer(text):
         pieces.append(text[pos:m.start()])
         seps.append(None if pos == 0 else prev)

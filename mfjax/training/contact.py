@@ -30,7 +30,6 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-import flax.struct
 import jax
 import jax.numpy as jnp
 import numpy as np
