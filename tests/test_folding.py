@@ -154,22 +154,46 @@ def test_oracle_bottom_up_fold_halves_the_garment(folded_tank):
 ORACLE_SEED, ORACLE_RESOLUTION, ORACLE_GARMENTS = 0, 700, 1
 
 
+_ORACLE_RUN = """
+import json, sys
+import numpy as np
+from mfjax import metrics
+from mfjax.folding import generate as gen
+from mfjax.garments.garment import CATEGORIES
+seed, resolution, n = (int(a) for a in sys.argv[1:4])
+config = gen.GenConfig(garments={c: n for c in CATEGORIES}, resolution=resolution, batch=n,
+                       variants="default", seed=seed, num_points=64)
+folder = gen.ShardFolder(config)
+out = {}
+for spec in gen.plan_shards(config):
+    prep = gen.prepare_shard(config, spec)
+    (res,) = folder.fold([prep])
+    out[spec.category] = [
+        metrics.fold_metrics(spec.category, g.vertices, res.final[0][b, :g.num_vertices])
+        for b, g in enumerate(prep.garments)]
+plain = lambda v: (bool(v) if isinstance(v, (bool, np.bool_)) else
+                   float(v) if isinstance(v, (int, float, np.number)) else v)
+print(json.dumps({c: [{k: plain(v) for k, v in m.items()} for m in ms] for c, ms in out.items()}))
+"""
+
+
 @pytest.fixture(scope="module")
 def oracle_metrics():
-    from mfjax.folding import generate as gen
-    from mfjax.garments.garment import CATEGORIES
-    config = gen.GenConfig(garments={c: ORACLE_GARMENTS for c in CATEGORIES},
-                           resolution=ORACLE_RESOLUTION, batch=ORACLE_GARMENTS,
-                           variants="default", seed=ORACLE_SEED, num_points=64)
-    folder = gen.ShardFolder(config)
-    out = {}
-    for spec in gen.plan_shards(config):
-        prep = gen.prepare_shard(config, spec)
-        (res,) = folder.fold([prep])
-        out[spec.category] = [
-            metrics.fold_metrics(spec.category, g.vertices, res.final[0][b, :g.num_vertices])
-            for b, g in enumerate(prep.garments)]
-    return out
+    """The folds run in a subprocess with the default build: they are execution-bound, and
+    XLA's -O2 folds them in 34 s where the suite's fast-compile build (tests/conftest.py)
+    takes 85 s, compilation included [2-core CPU]."""
+    import json
+    import os
+    import subprocess
+    import sys
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    env.pop("XLA_FLAGS", None)
+    args = [str(a) for a in (ORACLE_SEED, ORACLE_RESOLUTION, ORACLE_GARMENTS)]
+    r = subprocess.run([sys.executable, "-c", _ORACLE_RUN, *args], cwd=root, env=env,
+                       capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-4000:]
+    return json.loads(r.stdout.strip().splitlines()[-1])
 
 
 @pytest.mark.parametrize("category", ["no-sleeve", "short-sleeve", "long-sleeve", "pants"])
