@@ -274,6 +274,15 @@ def _plan(planner: Planner, points, text_embedding, key):
                                              points, text_embedding, key, z_scale=0.0)
 
 
+def stack_grasp_flags(config: LoopConfig, lower_half) -> jax.Array:
+    """bool [S]: the stages that pinch through the stack under `config.grasp_stack`
+    (every stage for True, the `lower_half` ones for "bottom_up", none for False)."""
+    lower_half = jnp.asarray(lower_half, bool)
+    if config.grasp_stack == "bottom_up":
+        return lower_half
+    return jnp.full(lower_half.shape, bool(config.grasp_stack))
+
+
 def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothState,
                      point_ids, stage_embeddings, stage_grippers: Sequence[int], key,
                      config: LoopConfig = LoopConfig(),
@@ -338,10 +347,8 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
         if stack_flags.shape != lower_flags.shape:
             raise ValueError(f"fold_closed_loop: {len(stage_grippers)} stages but "
                              f"stage_stack_grasp of shape {stack_flags.shape}")
-    elif config.grasp_stack == "bottom_up":
-        stack_flags = lower_flags
     else:
-        stack_flags = jnp.full(lower_flags.shape, bool(config.grasp_stack))
+        stack_flags = stack_grasp_flags(config, lower_flags)
 
     def run_stage(num_grippers, carry, stage_in):
         """One stage (plans, then release and settle). The stage's kind (`lower_half`,

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mfjax import metrics, sim
-from mfjax.control.closed_loop import LoopConfig, Planner, fold_closed_loop
+from mfjax.control.closed_loop import LoopConfig, Planner, fold_closed_loop, stack_grasp_flags
 from mfjax.folding import fold_sequence_host, num_grippers, split_task_id
 from mfjax.folding.plans import FoldTiming
 from mfjax.folding.program import SEPARATE_ITERATIONS
@@ -109,14 +109,6 @@ def _program_config(config: LoopConfig) -> LoopConfig:
     pinch the stack go in as arguments, so only whether each is on stays in the key."""
     return config.replace(replan_tolerance=1.0 if config.tolerance_on else 0.0,
                           grasp_stack=bool(config.grasp_stack))
-
-
-def _stack_flags(config: LoopConfig, lower_half) -> jax.Array:
-    """bool [S]: the stages that pinch through the stack (`LoopConfig.grasp_stack`)."""
-    lower_half = jnp.asarray(lower_half, bool)
-    if config.grasp_stack == "bottom_up":
-        return lower_half
-    return jnp.full(lower_half.shape, bool(config.grasp_stack))
 
 
 @functools.lru_cache(maxsize=None)
@@ -237,7 +229,7 @@ def run_closed_loop(planner: Planner, garments: Sequence, stages: StagePlan, see
     lower_half = jnp.asarray(stages.lower_half, bool)
     config.validate()  # (the compiled loop's key no longer holds the tolerance's values)
     tolerances = jnp.asarray(config.stage_tolerances(len(stages.grippers)))
-    stack = _stack_flags(config, lower_half)
+    stack = stack_grasp_flags(config, lower_half)
     if config.robot == "floating" and config.observe == "vertices":
         fn = _loop_fn(tuple(stages.grippers), _program_config(config))
         final, trace = fn(planner, model, state, jnp.asarray(ids), jnp.asarray(stages.embeddings),

@@ -310,8 +310,8 @@ def _corrections_first_slots(x, x0, w, nbr, nbr_mask, distance, friction, n_used
 def _corrections_used_slots(x, x0, w, nbr, nbr_mask, distance, friction, n_used):
   """As `_corrections_all_slots`, over the first `n_used` slots by a loop with that trip
   count (the slots summed in the same order). One slot body to trace and compile instead
-  of the buckets' branches; each iteration is one host-side step of the loop, so this is
-  the CPU's path."""
+  of the buckets' branches; the CPU's path (on an accelerator a loop with a traced trip
+  count costs the host a wait per iteration)."""
   disp = x - x0
 
   def body(k, acc):
@@ -376,11 +376,12 @@ def collision_corrections(x: jax.Array, x0: jax.Array, w: jax.Array, nbr: jax.Ar
   The lists are compacted (a vertex's partners fill its first slots), and most vertices
   of a garment have a few partners while K is sized for the layers of a fold, so only
   the first slots up to the last one in use are computed. On the CPU: by a loop over
-  those slots, garment by garment under `vmap` (one slot body to compile: the shipped closed
-  loop on 8 pants compiles in a quarter less time than with the branches below, and its
-  folds came out bit for bit the same). Elsewhere: rounded up to a power of two (`_slot_buckets`), by one real
-  branch per batch. The result is the all-slot sum (up to float rounding where the
-  slots are fused differently); derivatives are those of the all-slot sum.
+  those slots, garment by garment under `vmap` (one slot body to compile: the shipped
+  closed loop on 8 pants compiles in a quarter less time than with the branches below,
+  and its folds came out bit for bit the same). Elsewhere: rounded up to a power of two
+  (`_slot_buckets`), by one real branch per batch. The result is the all-slot sum (up
+  to float rounding where the slots are fused differently); derivatives are those of
+  the all-slot sum.
   """
   distance = jnp.asarray(distance, x.dtype)
   friction = jnp.asarray(friction, x.dtype)
