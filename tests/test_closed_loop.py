@@ -66,6 +66,61 @@ def test_batch_equals_single(planner, garments, stages, batch_run):
     np.testing.assert_allclose(pad["final"][0, :v], alone["final"][0, :v], atol=2e-4)
 
 
+
+def test_regrasps_grasp_again_only_while_the_plan_still_moves(planner, garments, stages,
+                                                             batch_run):
+    """LoopConfig.regrasps=1 on the batch of two, against the one-round loop (batch_run).
+    The moving planner's plan moves the cloud's farthest point 0.2 x its radius, so from
+    the state after the first round's settle garment b's check plans 0.2 * r_b metres.
+    A threshold above both: no second round (the stage is the one-round loop's, then its
+    final state held); below both: both grasp again and fold further; between them: only
+    the garment whose plan passes it does, and the other stays as the one-round loop
+    left it (the batched while_loop freezes it). One compilation for the three (the
+    threshold is an input)."""
+    per = LOOP.frames_per_stage
+    cfg = LOOP.replace(regrasps=1)
+    assert cfg.frames_per_stage == 2 * per
+    radius = []
+    for b, g in enumerate(garments):
+        obs = batch_run["frames"][b, per - 1][episode.observation_ids(g.num_vertices, N, b)]
+        radius.append(np.max(np.linalg.norm(obs - obs.mean(0), axis=-1)))
+    motion = 0.2 * np.asarray(radius)
+    assert abs(motion[0] - motion[1]) > 2e-3, motion  # the two garments are told apart
+    big = int(np.argmax(motion))
+    runs = {name: episode.run_closed_loop(planner, garments, stages, seed=0,
+                                          config=cfg.replace(regrasp_motion=float(thr)))
+            for name, thr in (("none", 10 * motion.max()), ("both", 0.1 * motion.min()),
+                              ("one", motion.mean()))}
+    fn = episode._loop_fn(tuple(stages.grippers), episode._program_config(cfg))
+    assert fn._cache_size() == 1
+    plans = batch_run["trace"].plans_used[:, 0]
+    for name, out in runs.items():
+        tr = out["trace"]
+        assert out["frames"].shape[1] == 2 * per
+        assert tr.contacts.shape[2] == 2 * LOOP.max_replans
+        for b, g in enumerate(garments):
+            v = g.num_vertices
+            again = name == "both" or (name == "one" and b == big)
+            fr = out["frames"][b, :, :v]
+            # The first round is the one-round loop's.
+            np.testing.assert_allclose(fr[:per], batch_run["frames"][b, :, :v], atol=2e-4)
+            second = tr.contact_valid[b, 0, LOOP.max_replans]
+            if not again:
+                np.testing.assert_array_equal(fr[per:], np.broadcast_to(fr[per - 1], fr[per:].shape))
+                assert tr.plans_used[b, 0] == plans[b] and not second.any(), name
+                continue
+            # A fresh grasp on what the second round observes, and more of the fold.
+            assert second.any() and tr.plans_used[b, 0] > plans[b], name
+            obs = fr[per - 1][episode.observation_ids(g.num_vertices, N, b)]
+            c = tr.contacts[b, 0, LOOP.max_replans][second]
+            assert np.min(np.linalg.norm(obs[None] - c[:, None], axis=-1), axis=1).max() < 1e-4
+            assert np.all(np.isfinite(fr))
+            assert np.abs(fr[-1] - fr[per - 1]).max() > 1e-2, name
+    for bad in (dict(regrasps=-1), dict(regrasps=1, regrasp_motion=0.0),
+                dict(regrasps=1, robot="arm")):
+        with pytest.raises(ValueError, match="regrasp"):
+            LOOP.replace(**bad).validate()
+
 # --------------------------------------------- start positions, per-stage execution
 
 def test_start_positions_reproduce_the_default(planner, garments, stages, batch_run):

@@ -115,7 +115,8 @@ def test_batch_does_not_mix_garments(planner, garments, stages, arm_run):
     config, mounts, q_park, camera = episode.hardware_inputs(garments[::-1], ARM)
     fn = episode._hardware_loop_fn((2,), config)
     final, trace = fn(planner, model, state, jnp.asarray(ids), jnp.asarray(stages.embeddings),
-                      jnp.asarray([True]), keys, jnp.zeros(1), jnp.zeros(1, bool), mounts, q_park,
+                      jnp.asarray([True]), keys, jnp.zeros(1), jnp.zeros(1, bool), jnp.float32(0.8),
+                      mounts, q_park,
                       camera)
     for b, g in enumerate(garments):
         v = g.num_vertices

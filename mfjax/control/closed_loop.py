@@ -119,6 +119,17 @@ class LoopConfig:
       20, same draw: 0.02 m 0.88 / 0.75; pants' leg fold kept and its bottom-up fold
       re-planned, (1000, 0), 0.94 / 0.69; the other way round, (0, 1000), 0.81 / 0.88:
       re-planning the leg fold is what zero-shot pants need.
+    regrasps: extra grasp rounds a stage may run (0, the default: one round). After a
+      round's release and settle the loop observes and plans the stage once more; while
+      that plan still moves some point more than `regrasp_motion`, the stage grasps anew
+      (a fresh contact selection, its first plan's grasp rule) and runs another round of
+      up to `max_replans` plans, release and settle, at most `regrasps` times. Rounds not
+      run repeat the stage's final state in the trace, so every stage keeps
+      `frames_per_stage` frames. Session 24 (test draw, seed 1234, 32 held-out pants,
+      CPU): after the shipped loop's bottom-up fold, a fresh plan moves some point 1.0-1.2
+      m in the four garments that miss on area (one leg carried, the other left), and at
+      most 0.59 m in the successes.
+    regrasp_motion: metres; the plan motion above which a stage grasps again (`regrasps`).
     record_plans: keep each stage's first plan (the CVAE's trajectory from the stage's
       first observation) in `LoopTrace.plans` (off by default: the trace stays small and
       the default loop compiles as before).
@@ -140,6 +151,8 @@ class LoopConfig:
     contact_primary_motion: float = struct.field(pytree_node=False, default=0.5)
     finish_plan: bool = struct.field(pytree_node=False, default=False)
     replan_tolerance: float | tuple[float, ...] = struct.field(pytree_node=False, default=0.0)
+    regrasps: int = struct.field(pytree_node=False, default=0)
+    regrasp_motion: float = struct.field(pytree_node=False, default=0.8)
 
     def validate(self) -> "LoopConfig":
         if self.mode not in MODES:
@@ -168,6 +181,14 @@ class LoopConfig:
                                   or self.finish_plan):
             raise ValueError('replan_tolerance needs mode="full", observe="vertices" and no '
                              "finish_plan (it compares the cloud with the plan point by point)")
+        if not isinstance(self.regrasps, int) or isinstance(self.regrasps, bool) or self.regrasps < 0:
+            raise ValueError(f"LoopConfig.regrasps must be an int >= 0, got {self.regrasps!r}")
+        if self.regrasps and not self.regrasp_motion > 0.0:
+            raise ValueError(f"LoopConfig.regrasp_motion must be > 0 (metres), got "
+                             f"{self.regrasp_motion}")
+        if self.regrasps and self.robot == "arm":
+            raise ValueError('LoopConfig.regrasps needs robot="floating" (the arms\' retreat '
+                             "and re-assignment between rounds are not modelled)")
         if self.max_replans < 1 or self.settle_frames < 0 or self.steps_per_frame < 1:
             raise ValueError("max_replans >= 1, settle_frames >= 0, steps_per_frame >= 1")
         return self
@@ -188,8 +209,13 @@ class LoopConfig:
         return tol
 
     @property
-    def frames_per_stage(self) -> int:
+    def frames_per_round(self) -> int:
+        """Frames of one grasp round: its plans' segments, then the settle."""
         return self.max_replans * self.replan_frames + self.settle_frames
+
+    @property
+    def frames_per_stage(self) -> int:
+        return (1 + self.regrasps) * self.frames_per_round
 
     def selection(self, num_points: int, **overrides) -> contact_sel.SelectionConfig:
         """The contact selection the loop runs on clouds of `num_points` points
@@ -288,7 +314,7 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
                      config: LoopConfig = LoopConfig(),
                      stage_lower_half: Sequence[bool] | None = None,
                      arm_setup=None, camera=None, stage_tolerances=None,
-                     stage_stack_grasp=None):
+                     stage_stack_grasp=None, regrasp_motion=None):
     """Folds one garment through its stages in closed loop.
 
     Args:
@@ -312,6 +338,8 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
         when `config.grasp_stack` is on; default: every stage for True, the
         `stage_lower_half` stages for "bottom_up". So the two settings can share one
         compilation (`episode` passes the flags).
+      regrasp_motion: float (may be traced), metres, in place of `config.regrasp_motion`
+        (with `config.regrasps`), so loops that differ only in it share one compilation.
     Returns:
       (final ClothState, LoopTrace).
     """
@@ -349,6 +377,8 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
                              f"stage_stack_grasp of shape {stack_flags.shape}")
     else:
         stack_flags = stack_grasp_flags(config, lower_flags)
+    regrasp_above = jnp.asarray(config.regrasp_motion if regrasp_motion is None
+                                else regrasp_motion, jnp.float32)
 
     def run_stage(num_grippers, carry, stage_in):
         """One stage (plans, then release and settle). The stage's kind (`lower_half`,
@@ -483,46 +513,103 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
                 st, fr = sim.rollout(model, st, ctrl, spf)
             return (st, idx, valid, now_done, first_traj, cur_traj, plan_t, kk, ext), (fr, pts[idx], valid & (r == 0) | (valid & ~now_done), ~now_done, ext_out)
 
-        no_plan = jnp.zeros((planner.cvae_config.num_frames, point_ids.shape[0], 3), jnp.float32)
-        init = (state, jnp.zeros(2, jnp.int32), jnp.zeros(2, bool), jnp.asarray(False),
-                no_plan, no_plan, jnp.asarray(0, jnp.int32), k_stage,
-                {"q": q_arm} if arm_mode else {})
-        (state, _, _, _, first_plan, _, _, _, ext), (fr, cpos, cval, active, ext_out) = jax.lax.scan(
-            one_plan, init, jnp.arange(config.max_replans))
-        out = dict(contacts=cpos, valid=cval, used=jnp.sum(active.astype(jnp.int32)),
-                   plan=first_plan if config.record_plans else None)
-        if camera_mode:
-            out["camera"] = ext_out
-        if arm_mode:
-            # Release; the fingertips rise while the cloth settles.
-            flat = lambda a: a.reshape((-1,) + a.shape[2:])
-            q_arm = ext["q"]
-            rec = [flat(ext_out["q"]), flat(ext_out["gripper_pos"]), flat(ext_out["gripper_on"])]
-            fr = flat(fr)
-            if config.settle_frames:
-                state, settle, q_arm, *rec_settle = robot.retreat(
-                    arm_setup, model, state, q_arm, config.settle_frames, spf,
-                    splits=config.arm_splits)
-                fr = jnp.concatenate([fr, settle], axis=0)
-                rec = [jnp.concatenate([a, b], axis=0) for a, b in zip(rec, rec_settle)]
-            stats = ext_out["stats"]
-            out["arm"] = dict(
-                q=rec[0], gripper_pos=rec[1], gripper_on=rec[2], perm=ext_out["perm"][0],
-                grasp_ok=ext_out["ok"][0], grasp_skipped=ext_out["skipped"][0],
-                unreachable=jnp.sum(stats.unreachable), colliding=jnp.sum(stats.colliding),
-                speed_limited=jnp.sum(stats.speed_limited), max_error=jnp.max(stats.max_error))
-        else:
-            # Release and settle.
-            off = sim.Control(
-                gripper_pos=jnp.broadcast_to(state.gripper_pos, (config.settle_frames * spf, 2, 3)),
-                gripper_on=jnp.zeros((config.settle_frames * spf, 2), bool))
-            if config.settle_frames:
-                state, settle = sim.rollout(model, state, off, spf)
-                fr = jnp.concatenate([fr.reshape((-1,) + fr.shape[2:]), settle], axis=0)
+        def run_round(state, k_round, q_arm):
+            """One grasp round: up to max_replans plans (a new grasp at the first), then
+            release and settle. Returns (state, q_arm, per-round outputs)."""
+            no_plan = jnp.zeros((planner.cvae_config.num_frames, point_ids.shape[0], 3), jnp.float32)
+            init = (state, jnp.zeros(2, jnp.int32), jnp.zeros(2, bool), jnp.asarray(False),
+                    no_plan, no_plan, jnp.asarray(0, jnp.int32), k_round,
+                    {"q": q_arm} if arm_mode else {})
+            (state, _, _, _, first_plan, _, _, _, ext), (fr, cpos, cval, active, ext_out) = jax.lax.scan(
+                one_plan, init, jnp.arange(config.max_replans))
+            out = dict(contacts=cpos, valid=cval, used=jnp.sum(active.astype(jnp.int32)),
+                       plan=first_plan if config.record_plans else None)
+            if camera_mode:
+                out["camera"] = ext_out
+            if arm_mode:
+                # Release; the fingertips rise while the cloth settles.
+                flat = lambda a: a.reshape((-1,) + a.shape[2:])
+                q_arm = ext["q"]
+                rec = [flat(ext_out["q"]), flat(ext_out["gripper_pos"]), flat(ext_out["gripper_on"])]
+                fr = flat(fr)
+                if config.settle_frames:
+                    state, settle, q_arm, *rec_settle = robot.retreat(
+                        arm_setup, model, state, q_arm, config.settle_frames, spf,
+                        splits=config.arm_splits)
+                    fr = jnp.concatenate([fr, settle], axis=0)
+                    rec = [jnp.concatenate([a, b], axis=0) for a, b in zip(rec, rec_settle)]
+                stats = ext_out["stats"]
+                out["arm"] = dict(
+                    q=rec[0], gripper_pos=rec[1], gripper_on=rec[2], perm=ext_out["perm"][0],
+                    grasp_ok=ext_out["ok"][0], grasp_skipped=ext_out["skipped"][0],
+                    unreachable=jnp.sum(stats.unreachable), colliding=jnp.sum(stats.colliding),
+                    speed_limited=jnp.sum(stats.speed_limited), max_error=jnp.max(stats.max_error))
             else:
-                fr = fr.reshape((-1,) + fr.shape[2:])
-        out["frames"] = fr
+                # Release and settle.
+                off = sim.Control(
+                    gripper_pos=jnp.broadcast_to(state.gripper_pos, (config.settle_frames * spf, 2, 3)),
+                    gripper_on=jnp.zeros((config.settle_frames * spf, 2), bool))
+                if config.settle_frames:
+                    state, settle = sim.rollout(model, state, off, spf)
+                    fr = jnp.concatenate([fr.reshape((-1,) + fr.shape[2:]), settle], axis=0)
+                else:
+                    fr = fr.reshape((-1,) + fr.shape[2:])
+            out["frames"] = fr
+            return state, q_arm, out
+
+        if not config.regrasps:
+            state, q_arm, out = run_round(state, k_stage, q_arm)
+            return (state, key, q_arm), out
+        state, out = regrasp_rounds(run_round, state, k_stage, q_arm, emb)
         return (state, key, q_arm), out
+
+    def regrasp_rounds(run_round, state, k_stage, q_arm, emb):
+        """Grasp rounds of one stage while a fresh plan after a round's settle still moves
+        some point more than `regrasp_motion` (at most 1 + regrasps rounds). A
+        `while_loop`: unbatched it stops at the first round that leaves the stage done;
+        under `vmap` it runs while any garment needs another round, the others kept as
+        they are. Round 0 uses the stage's key, so its result is the one-round loop's."""
+        rounds = 1 + config.regrasps
+
+        def observe_now(st, kk):
+            if camera_mode:
+                return perception.observe(
+                    camera, st.positions, model.faces, kk, num_points=point_ids.shape[0],
+                    tile=config.camera_tile, face_mask=model.face_mask,
+                    table_height=model.params.table_height)[0]
+            return st.positions[point_ids]
+
+        # Per-round output buffers (shapes by tracing alone, no compilation).
+        shapes = jax.eval_shape(lambda st, q: run_round(st, k_stage, q)[2], state, q_arm)
+        buf = jax.tree.map(lambda a: jnp.zeros((rounds,) + a.shape, a.dtype), shapes)
+
+        def again(c):
+            j, _, need, _ = c
+            return need & (j < rounds)
+
+        def one_round(c):
+            j, st, _, buf = c
+            k_round = jax.lax.cond(j == 0, lambda: k_stage,
+                                   lambda: jax.random.fold_in(k_stage, j))
+            st, _, o = run_round(st, k_round, q_arm)
+            buf = jax.tree.map(lambda b, a: b.at[j].set(a), buf, o)
+            k_check = jax.random.fold_in(k_round, rounds + 1)
+            traj = _plan(planner, observe_now(st, k_check), emb, k_check)
+            need = jnp.max(jnp.linalg.norm(traj[-1] - traj[0], axis=-1)) > regrasp_above
+            return j + 1, st, need, buf
+
+        j, state, _, buf = jax.lax.while_loop(
+            again, one_round, (jnp.asarray(0, jnp.int32), state, jnp.asarray(True), buf))
+        ran = jnp.arange(rounds) < j
+        # Rounds not run hold the stage's final state (buffers of contacts stay invalid).
+        frames = jnp.where(ran[:, None, None, None], buf["frames"], state.positions[None, None])
+        merge = lambda a: a.reshape((-1,) + a.shape[2:])  # [rounds, R, ...] -> [rounds*R, ...]
+        out = dict(frames=merge(frames), contacts=merge(buf["contacts"]),
+                   valid=merge(buf["valid"]), used=jnp.sum(buf["used"]),
+                   plan=buf["plan"][0] if config.record_plans else None)
+        if camera_mode:
+            out["camera"] = jax.tree.map(merge, buf["camera"])
+        return state, out
 
     # Consecutive stages with one gripper count run as one scan over stages (their
     # contact selection's static shapes differ between counts).

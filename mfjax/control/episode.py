@@ -92,23 +92,25 @@ def observation_ids(num_vertices: int, num_points: int, seed: int) -> np.ndarray
 @functools.lru_cache(maxsize=None)
 def _loop_fn(stage_grippers: tuple[int, ...], config: LoopConfig):
     """The batched loop `fn(planner, model, state, point_ids, emb, lower_half, keys,
-    tolerances, stack)`; `lower_half` (bool [S]), `tolerances` (float32 [S], each stage's
-    replan tolerance) and `stack` (bool [S], the stages that pinch the stack) are
-    arguments, so stage plans that differ only in which stages are bottom-up, or configs
-    only in tolerance values or grasp_stack True / "bottom_up" (`_program_config`), share
-    one compilation."""
-    def one(planner, model, state, point_ids, emb, lower_half, key, tolerances, stack):
+    tolerances, stack, regrasp)`; `lower_half` (bool [S]), `tolerances` (float32 [S], each
+    stage's replan tolerance), `stack` (bool [S], the stages that pinch the stack) and
+    `regrasp` (float32 [], the regrasp motion) are arguments, so stage plans that differ
+    only in which stages are bottom-up, or configs only in tolerance values, grasp_stack
+    True / "bottom_up" or regrasp_motion (`_program_config`), share one compilation."""
+    def one(planner, model, state, point_ids, emb, lower_half, key, tolerances, stack, regrasp):
         return fold_closed_loop(planner, model, state, point_ids, emb, stage_grippers, key,
                                 config, lower_half, stage_tolerances=tolerances,
-                                stage_stack_grasp=stack)
-    return jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0, None, None, 0, None, None)))
+                                stage_stack_grasp=stack, regrasp_motion=regrasp)
+    return jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0, None, None, 0, None, None, None)))
 
 
 def _program_config(config: LoopConfig) -> LoopConfig:
-    """`config` as the key of its compiled loop: the tolerance's values and which stages
-    pinch the stack go in as arguments, so only whether each is on stays in the key."""
+    """`config` as the key of its compiled loop: the tolerance's values, which stages
+    pinch the stack and the regrasp motion go in as arguments, so only whether each is on
+    stays in the key."""
     return config.replace(replan_tolerance=1.0 if config.tolerance_on else 0.0,
-                          grasp_stack=bool(config.grasp_stack))
+                          grasp_stack=bool(config.grasp_stack),
+                          regrasp_motion=LoopConfig.regrasp_motion)
 
 
 @functools.lru_cache(maxsize=None)
@@ -121,18 +123,20 @@ def default_arm():
 @functools.lru_cache(maxsize=None)
 def _hardware_loop_fn(stage_grippers: tuple[int, ...], config: LoopConfig):
     """`_loop_fn` with the arms (mounts, q_park batched) and/or the camera (shared):
-    `fn(planner, model, state, point_ids, emb, lower_half, keys, tolerances, stack, mounts,
-    q_park, camera)`."""
-    def one(planner, model, state, point_ids, emb, lower_half, key, tolerances, stack, mounts,
-            q_park, camera):
+    `fn(planner, model, state, point_ids, emb, lower_half, keys, tolerances, stack, regrasp,
+    mounts, q_park, camera)`."""
+    def one(planner, model, state, point_ids, emb, lower_half, key, tolerances, stack, regrasp,
+            mounts, q_park, camera):
         setup = None
         if config.robot == "arm":
             from mfjax import robot
             setup = robot.ArmSetup(arm=default_arm(), mounts=mounts, q_park=q_park)
         return fold_closed_loop(planner, model, state, point_ids, emb, stage_grippers, key,
                                 config, lower_half, arm_setup=setup, camera=camera,
-                                stage_tolerances=tolerances, stage_stack_grasp=stack)
-    return jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0, None, None, 0, None, None, 0, 0, None)))
+                                stage_tolerances=tolerances, stage_stack_grasp=stack,
+                                regrasp_motion=regrasp)
+    return jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0, None, None, 0, None, None, None, 0, 0,
+                                          None)))
 
 
 def hardware_inputs(garments: Sequence, config: LoopConfig, mounts=None):
@@ -230,15 +234,16 @@ def run_closed_loop(planner: Planner, garments: Sequence, stages: StagePlan, see
     config.validate()  # (the compiled loop's key no longer holds the tolerance's values)
     tolerances = jnp.asarray(config.stage_tolerances(len(stages.grippers)))
     stack = stack_grasp_flags(config, lower_half)
+    regrasp = jnp.float32(config.regrasp_motion)
     if config.robot == "floating" and config.observe == "vertices":
         fn = _loop_fn(tuple(stages.grippers), _program_config(config))
         final, trace = fn(planner, model, state, jnp.asarray(ids), jnp.asarray(stages.embeddings),
-                          lower_half, keys, tolerances, stack)
+                          lower_half, keys, tolerances, stack, regrasp)
     else:
         config, mounts, q_park, camera = hardware_inputs(garments, config, mounts)
         fn = _hardware_loop_fn(tuple(stages.grippers), _program_config(config))
         final, trace = fn(planner, model, state, jnp.asarray(ids), jnp.asarray(stages.embeddings),
-                          lower_half, keys, tolerances, stack, mounts, q_park, camera)
+                          lower_half, keys, tolerances, stack, regrasp, mounts, q_park, camera)
         if mounts is not None:
             extra["mounts"] = jax.tree.map(np.asarray, mounts)
     return {"final": np.asarray(final.positions), "counts": np.array([g.num_vertices for g in garments]),
