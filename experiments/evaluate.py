@@ -47,8 +47,9 @@ ABLATIONS = {
     "Ours-5frames": dict(mode="full", replan_frames=5, max_replans=8),
     "Ours-NextStep": dict(mode="next_step", replan_frames=15, max_replans=3),
     "Ours w/o contact model": dict(mode="no_contact", replan_frames=15, max_replans=3),
-    # One plan per stage, executed in segments until it ends (20 frames: two of 15).
-    "Ours w/o closed loop": dict(mode="open_loop", replan_frames=15, max_replans=2),
+    # One plan per stage, executed in segments until it ends (20 frames: two of 15), and
+    # one grasp round (a later round would observe and plan again).
+    "Ours w/o closed loop": dict(mode="open_loop", replan_frames=15, max_replans=2, regrasps=0),
 }
 
 # --grasp-stack's choices -> LoopConfig.grasp_stack
@@ -89,6 +90,13 @@ def parse_args(argv=None):
                         "plan by more than this mean distance (LoopConfig.replan_tolerance; "
                         "0: re-plan every segment; default: LoopConfig's); the full loop and "
                         "its re-planning rows only")
+    p.add_argument("--regrasps", type=int, default=None,
+                   help="extra grasp rounds a stage may run while a fresh plan after its "
+                        "settle still moves some point more than --regrasp-motion "
+                        "(LoopConfig.regrasps; 0: off; default: LoopConfig's); every row "
+                        "but the open loop's")
+    p.add_argument("--regrasp-motion", type=float, default=None,
+                   help="metres (LoopConfig.regrasp_motion; default: LoopConfig's)")
     p.add_argument("--arm", action="store_true", help="Table IV (arms vs floating) also in --quick")
     p.add_argument("--no-arm", action="store_true", help="skip Table IV")
     p.add_argument("--arm-only", action="store_true",
@@ -106,7 +114,8 @@ def parse_args(argv=None):
 
 def loop_switches(args, mode: str = "full") -> dict:
     """LoopConfig fields set from the command line (the rest stay LoopConfig's defaults)
-    for a loop of `mode` (the tolerance switch compares with a whole plan: "full" only)."""
+    for a loop of `mode` (the tolerance switch compares with a whole plan: "full" only;
+    grasp rounds re-plan, so not in the open loop)."""
     out = {}
     if args.grasp_stack is not None:
         out["grasp_stack"] = GRASP_STACK[args.grasp_stack]
@@ -114,6 +123,10 @@ def loop_switches(args, mode: str = "full") -> dict:
         out["contact_primary_motion"] = args.contact_primary_motion
     if args.replan_tolerance is not None and mode == "full":
         out["replan_tolerance"] = args.replan_tolerance
+    if getattr(args, "regrasps", None) is not None and mode != "open_loop":
+        out["regrasps"] = args.regrasps
+    if getattr(args, "regrasp_motion", None) is not None:
+        out["regrasp_motion"] = args.regrasp_motion
     return out
 
 
@@ -291,14 +304,16 @@ def main(argv=None) -> int:
                 ref = None if oracle_finals is None else oracle_finals[g.name]
                 r = episode.score(category, g, out["final"][b], ref)
                 # Where a fold falls short: the area ratio after each stage (its settle
-                # included) and the plans each stage ran (max_replans: the cap).
+                # included), the plans each stage ran (max_replans a round: the cap) and
+                # its grasp rounds.
                 per = config.frames_per_stage
                 stage_ends = out["frames"][b, per - 1::per, :g.num_vertices]
                 r.update(garment=g.name, category=category, table=tag, instruction=instruction,
                          task_ids=stages.task_ids, seconds=round(time.time() - t_run, 2),
                          stage_area_ratio=[float(metrics.area_ratio(g.vertices, x))
                                            for x in stage_ends],
-                         plans_per_stage=out["trace"].plans_used[b].tolist())
+                         plans_per_stage=out["trace"].plans_used[b].tolist(),
+                         grasp_rounds_per_stage=out["trace"].rounds_used[b].tolist())
                 arm = out["trace"].arm
                 if arm is not None:
                     r.update(arm_unreachable=int(arm.unreachable[b].sum()),

@@ -19,6 +19,8 @@ import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
 
+import numpy as np
+
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(prog="python -m experiments.fold", description=__doc__,
@@ -37,6 +39,12 @@ def parse_args(argv=None):
     p.add_argument("--replan-tolerance", type=float, default=0.0,
                    help="metres: re-plan only when the observed cloud has left the plan by "
                         "more than this mean distance (0: re-plan every segment; full mode)")
+    p.add_argument("--regrasps", type=int, default=None,
+                   help="extra grasp rounds a stage may run while a fresh plan after its "
+                        "settle still moves some point more than --regrasp-motion metres "
+                        "(default: LoopConfig's)")
+    p.add_argument("--regrasp-motion", type=float, default=None,
+                   help="metres (default: LoopConfig's)")
     p.add_argument("--robot", default="floating", choices=("floating", "arm"),
                    help="floating grippers, or two xArm6 arms executing them (drawn in the GIF)")
     p.add_argument("--observe", default="vertices", choices=("vertices", "camera"),
@@ -89,12 +97,18 @@ def main(argv=None) -> int:
     from mfjax.control.closed_loop import LoopConfig, replans_for
     from mfjax.language import InstructionError
 
-    try:  # LoopConfig.validate bounds --replan-frames and --replan-tolerance
+    rounds = {k: v for k, v in (("regrasps", args.regrasps),
+                                ("regrasp_motion", args.regrasp_motion)) if v is not None}
+    if args.mode == "open_loop":  # one grasp round: a later one would observe and plan again
+        rounds.setdefault("regrasps", 0)
+    try:  # LoopConfig.validate bounds the loop's flags
         config = LoopConfig(mode=args.mode, replan_frames=args.replan_frames,
                             max_replans=replans_for(args.replan_frames), robot=args.robot,
-                            observe=args.observe, replan_tolerance=args.replan_tolerance).validate()
+                            observe=args.observe, replan_tolerance=args.replan_tolerance,
+                            **rounds).validate()
     except ValueError as e:
-        flag = "--replan-tolerance" if "replan_tolerance" in str(e) else "--replan-frames"
+        flag = ("--replan-tolerance" if "replan_tolerance" in str(e) else
+                "--regrasps / --regrasp-motion" if "regrasp" in str(e) else "--replan-frames")
         return fail(f"{flag}: {e}")
     try:
         stages = episode.plan_stages(args.instruction, category)
@@ -109,7 +123,8 @@ def main(argv=None) -> int:
         json.dump({**vars(args), "task_ids": stages.task_ids, "loop": {
             "mode": config.mode, "replan_frames": config.replan_frames,
             "max_replans": config.max_replans, "robot": config.robot,
-            "observe": config.observe, "replan_tolerance": config.replan_tolerance}}, f, indent=2)
+            "observe": config.observe, "replan_tolerance": config.replan_tolerance,
+            "regrasps": config.regrasps, "regrasp_motion": config.regrasp_motion}}, f, indent=2)
     print(f"{garment.name}: {garment.num_vertices} vertices; stages {stages.task_ids}", flush=True)
     # The oracle (the IoU's reference) compiles and runs in a second thread beside the
     # closed loop: XLA compiles on one core, so the two compilations overlap.
@@ -124,6 +139,7 @@ def main(argv=None) -> int:
     result.update(task_ids=stages.task_ids, match_scores=stages.scores, category=category,
                   garment=garment.name, seconds_closed_loop=round(t_loop, 2),
                   plans_per_stage=out["trace"].plans_used[0].tolist(),
+                  grasp_rounds_per_stage=out["trace"].rounds_used[0].tolist(),
                   oracle={k: oracle_score[k] for k in ("rectangularity", "area_ratio", "success")})
     tr = out["trace"]
     if tr.arm is not None:
@@ -143,6 +159,10 @@ def main(argv=None) -> int:
                           os.path.join(args.out, "final.png"), keypoints=False)
     if not args.no_gif:
         frames = out["frames"][0][:, :v]
+        if config.regrasps:  # rounds not run hold the stage's final state: leave them out
+            per = config.frames_per_round
+            ran = (np.arange(1 + config.regrasps)[None, :] < tr.rounds_used[0][:, None]).reshape(-1)
+            frames = frames[np.repeat(ran, per)]
         overlay = None
         if tr.arm is not None:
             overlay = arm_meshes(out["mounts"], tr.arm.q[0][::2])

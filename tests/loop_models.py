@@ -11,9 +11,10 @@ from mfjax.models import trajectory_cvae as tc
 from mfjax.models.pointnet2 import SALevel
 
 N = 128
-# The closed-loop tests' loop: two plans of 3 frames, 2 simulator steps a frame, 8 samples.
+# The closed-loop tests' loop: two plans of 3 frames, 2 simulator steps a frame, 8 samples,
+# one grasp round (test_closed_loop's regrasp test and the arm tests run two).
 LOOP = LoopConfig(replan_frames=3, max_replans=2, settle_frames=1, steps_per_frame=2,
-                  num_samples=8)
+                  num_samples=8, regrasps=0)
 CVAE = tc.CVAEConfig(num_points=N, text_dim=8, lang_dim=16, latent_dim=8, d_model=32,
                      num_heads=2, enc_layers=1, dec_layers=1, num_tokens=32,
                      sa_levels=(SALevel(32, 0.3, 8, (16, 32)), SALevel(8, 0.6, 8, (32, 32))),

@@ -28,6 +28,7 @@ def test_shapes_and_finiteness(batch_run, garments):
     tr = batch_run["trace"]
     assert tr.contacts.shape == (len(garments), 1, LOOP.max_replans, 2, 3)
     assert np.all(tr.plans_used >= 1) and np.all(tr.plans_used <= LOOP.max_replans)
+    np.testing.assert_array_equal(tr.rounds_used, 1)  # one grasp round without regrasps
 
 
 @pytest.fixture(scope="module")
@@ -108,16 +109,18 @@ def test_regrasps_grasp_again_only_while_the_plan_still_moves(planner, garments,
             if not again:
                 np.testing.assert_array_equal(fr[per:], np.broadcast_to(fr[per - 1], fr[per:].shape))
                 assert tr.plans_used[b, 0] == plans[b] and not second.any(), name
+                assert tr.rounds_used[b, 0] == 1, name
                 continue
             # A fresh grasp on what the second round observes, and more of the fold.
             assert second.any() and tr.plans_used[b, 0] > plans[b], name
+            assert tr.rounds_used[b, 0] == 2, name
             obs = fr[per - 1][episode.observation_ids(g.num_vertices, N, b)]
             c = tr.contacts[b, 0, LOOP.max_replans][second]
             assert np.min(np.linalg.norm(obs[None] - c[:, None], axis=-1), axis=1).max() < 1e-4
             assert np.all(np.isfinite(fr))
             assert np.abs(fr[-1] - fr[per - 1]).max() > 1e-2, name
     for bad in (dict(regrasps=-1), dict(regrasps=1, regrasp_motion=0.0),
-                dict(regrasps=1, robot="arm")):
+                dict(regrasps=1, mode="open_loop")):
         with pytest.raises(ValueError, match="regrasp"):
             LOOP.replace(**bad).validate()
 

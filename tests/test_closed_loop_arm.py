@@ -15,9 +15,11 @@ from mfjax.control import episode
 from mfjax.control.closed_loop import LoopConfig
 
 # "no_contact" picks among the most-moving points: valid grasps without a trained model.
-# One compiled loop for every test: the arms, observing through the camera.
+# One compiled loop for every test: the arms, observing through the camera, with a second
+# grasp round (the moving planner's check plan always passes the 1 cm regrasp motion).
 ARM = LoopConfig(replan_frames=3, max_replans=2, settle_frames=2, steps_per_frame=2,
-                 num_samples=16, mode="no_contact", robot="arm", observe="camera")
+                 num_samples=16, mode="no_contact", robot="arm", observe="camera",
+                 regrasps=1, regrasp_motion=0.01)
 FRAME_DT = ARM.steps_per_frame / 60.0
 
 
@@ -54,9 +56,17 @@ def _tips(arm, mounts_b, q):
 
 def test_arm_run_grasps_and_is_finite(arm_run, garments):
     tr = arm_run["trace"]
-    per_stage = ARM.max_replans * ARM.replan_frames + ARM.settle_frames
+    per_stage = 2 * (ARM.max_replans * ARM.replan_frames + ARM.settle_frames)  # two rounds
+    assert ARM.frames_per_stage == per_stage
     assert arm_run["frames"].shape[:2] == (len(garments), per_stage)
     assert tr.arm.q.shape == (len(garments), per_stage, 2, 6)
+    np.testing.assert_array_equal(tr.rounds_used, 2)
+    # Both rounds grasp anew (fresh contacts at each round's first plan), the arms retreat
+    # between them (grippers open at the end of the first round's settle).
+    r = ARM.max_replans
+    assert tr.contact_valid[:, 0, 0].any(axis=-1).all() and tr.contact_valid[:, 0, r].any(axis=-1).all()
+    assert not tr.arm.gripper_on[:, per_stage // 2 - 1].any()
+    assert tr.arm.gripper_on[:, per_stage // 2:].any(axis=(1, 2)).all()
     for b, g in enumerate(garments):
         assert np.all(np.isfinite(arm_run["frames"][b, :, : g.num_vertices]))
         assert not int(arm_run["error_bits"][b]) & sim.NONFINITE
@@ -89,8 +99,11 @@ def test_joint_and_speed_limits(arm_run):
     arm = episode.default_arm()
     q = arm_run["trace"].arm.q
     assert (q >= np.asarray(arm.q_lower) - 1e-5).all() and (q <= np.asarray(arm.q_upper) + 1e-5).all()
-    step = np.abs(np.diff(q, axis=1))
-    assert step.max() <= np.pi * FRAME_DT * (1 + 1e-4) + 1e-6, step.max()
+    # Within each grasp round (the approach to a round's or a stage's first grasp is not
+    # simulated: `robot.retreat`).
+    for part in np.split(q, 2, axis=1):
+        step = np.abs(np.diff(part, axis=1))
+        assert step.max() <= np.pi * FRAME_DT * (1 + 1e-4) + 1e-6, step.max()
 
 
 def test_cloth_stays_out_of_the_links(arm_run, garments):
@@ -115,7 +128,8 @@ def test_batch_does_not_mix_garments(planner, garments, stages, arm_run):
     config, mounts, q_park, camera = episode.hardware_inputs(garments[::-1], ARM)
     fn = episode._hardware_loop_fn((2,), config)
     final, trace = fn(planner, model, state, jnp.asarray(ids), jnp.asarray(stages.embeddings),
-                      jnp.asarray([True]), keys, jnp.zeros(1), jnp.zeros(1, bool), jnp.float32(0.8),
+                      jnp.asarray([True]), keys, jnp.zeros(1), jnp.zeros(1, bool),
+                      jnp.float32(ARM.regrasp_motion),
                       mounts, q_park,
                       camera)
     for b, g in enumerate(garments):
@@ -167,7 +181,7 @@ def test_unreachable_waypoint_is_flagged_not_teleported(planner, garments, stage
 
 def test_camera_loop_sees_the_top_surface(arm_run, garments):
     cam = arm_run["trace"].camera
-    assert cam.points.shape == (len(garments), 1, ARM.max_replans, N, 3)
+    assert cam.points.shape == (len(garments), 1, 2 * ARM.max_replans, N, 3)  # two rounds
     assert not cam.overflow.any() and (cam.count > 1000).all()
     _, state = _initial(garments)
     for b, g in enumerate(garments):

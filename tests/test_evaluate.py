@@ -131,6 +131,13 @@ def test_loop_switch_flags_map_to_the_loop_config():
     assert "replan_tolerance" not in evaluate.loop_switches(args, "open_loop")
     with pytest.raises(SystemExit, match="replan_tolerance must be >= 0"):
         evaluate.main(["--out", "/tmp/unused", "--replan-tolerance", "-1"])
+    # Grasp rounds: every row but the open loop's (a later round observes and plans again).
+    assert "regrasps" not in switches()
+    args = evaluate.parse_args(["--out", "/tmp/unused", "--regrasps", "0", "--regrasp-motion", "0.5"])
+    assert evaluate.loop_switches(args, "no_contact") == {"regrasps": 0, "regrasp_motion": 0.5}
+    assert "regrasps" not in evaluate.loop_switches(args, "open_loop")
+    from mfjax.control.closed_loop import LoopConfig
+    LoopConfig(**evaluate.ABLATIONS["Ours w/o closed loop"]).validate()  # no grasp rounds
 
 
 def test_the_main_row_is_the_default_loop_and_stages_are_about_40_frames():
