@@ -119,7 +119,7 @@ class LoopConfig:
       20, same draw: 0.02 m 0.88 / 0.75; pants' leg fold kept and its bottom-up fold
       re-planned, (1000, 0), 0.94 / 0.69; the other way round, (0, 1000), 0.81 / 0.88:
       re-planning the leg fold is what zero-shot pants need.
-    regrasps: extra grasp rounds a stage may run (0, the default: one round). After a
+    regrasps: extra grasp rounds a stage may run (default 1; 0: one round). After a
       round's release and settle the loop observes and plans the stage once more; while
       that plan still moves some point more than `regrasp_motion`, the stage grasps anew
       (a fresh contact selection, its first plan's grasp rule) and runs another round of
@@ -156,7 +156,7 @@ class LoopConfig:
     contact_primary_motion: float = struct.field(pytree_node=False, default=0.5)
     finish_plan: bool = struct.field(pytree_node=False, default=False)
     replan_tolerance: float | tuple[float, ...] = struct.field(pytree_node=False, default=0.0)
-    regrasps: int = struct.field(pytree_node=False, default=0)
+    regrasps: int = struct.field(pytree_node=False, default=1)
     regrasp_motion: float = struct.field(pytree_node=False, default=0.8)
 
     def validate(self) -> "LoopConfig":

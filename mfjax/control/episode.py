@@ -417,9 +417,11 @@ def execute_stages(planner: Planner, garments: Sequence, stages: StagePlan, seed
     two nearest frames (`loop_positions_at`). "exec_l2_frame10" compares that time.
     The ends do not share a time: the loop's stage lasts until its plan says done (each
     plan executes config.replan_frames frames, at most config.max_replans plans) and then
-    settles config.settle_frames frames (46 frames in all by default, every stage the
-    same length), the oracle's lasts F frames; "exec_l2_final" and "exec_chamfer_final"
-    compare the two settled end states (the loop's last frame against frame F).
+    settles config.settle_frames frames (51 frames a grasp round by default; with
+    config.regrasps a stage may grasp again, and its trace keeps every round's frames,
+    the rounds not run holding its end state), the oracle's lasts F frames;
+    "exec_l2_final" and "exec_chamfer_final" compare the two settled end states (the
+    loop's last frame against frame F).
 
     Plan: the stage's first plan, as the loop made it (config.record_plans; the CVAE's
     trajectory from the first observation with z at the prior mode); its frames 10 and F
