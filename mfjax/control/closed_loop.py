@@ -4,8 +4,10 @@ For each fold stage the loop observes the garment's point cloud (fixed mesh vert
 2048 points), generates the stage's future trajectory with the CVAE, takes the frame
 `replan_frames` ahead as the sub-goal, picks the grasp(s) with the contact ensemble, and
 executes `replan_frames` frames in the simulator before it observes and plans again. A
-stage ends when the plan predicts (almost) no more motion or after `max_replans`; the
-grippers then let go and the cloth settles.
+grasp round ends when the plan predicts (almost) no more motion or after `max_replans`;
+the grippers then let go and the cloth settles. The loop then looks again: while a fresh
+plan of the stage still moves the cloth a lot (`LoopConfig.regrasps`, `regrasp_motion`),
+the stage grasps anew and runs another round.
 
 Execution of one segment: a gripper closes on the chosen contact and follows the planned
 path of that point for `replan_frames` frames, its end point turned towards the contact
@@ -66,10 +68,10 @@ class LoopConfig:
       out before the CVAE re-plans from a mid-fold state, which it sees in training only
       as frames of the oracle's folds; with floating grippers nothing slips, so closing
       the loop less often costs little here.
-    max_replans: plans per stage at most (a stage is `max_replans * replan_frames` frames
-      at most, before the final settle; `replans_for` gives the count that keeps a stage
-      about 40 frames long: 3 at 15 frames, 4 at 10, 8 at 5).
-    settle_frames: frames after the release of each stage.
+    max_replans: plans per grasp round at most (a round is `max_replans * replan_frames`
+      frames at most, before its settle; `replans_for` gives the count that keeps a round
+      about 40 frames long: 3 at 15 frames, 4 at 10, 8 at 5; see `regrasps`).
+    settle_frames: frames after each release.
     steps_per_frame: simulator steps per dataset frame (as in the dataset: 6).
     mode: "full"; "next_step" (plan only the next frame); "no_contact" (random contacts
       among the most-moving points: the paper's w/o MF); "open_loop" (plan once per stage).
