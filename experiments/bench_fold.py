@@ -31,6 +31,9 @@ def parse_args(argv=None):
     p.add_argument("--contact")
     p.add_argument("--embeddings", help=".npz of text embeddings (machines without MiniLM)")
     p.add_argument("--oracle", action="store_true", help="also time the heuristic oracle")
+    p.add_argument("--regrasps", type=int, default=None,
+                   help="LoopConfig.regrasps (default: LoopConfig's); under vmap a batch runs "
+                        "a stage's second round when any of its garments needs one")
     return p.parse_args(argv)
 
 
@@ -54,7 +57,8 @@ def main(argv=None) -> int:
     planner = episode.load_planner(args.cvae, args.contact)
     task_ids = list(stages_for(args.category))
     stages = episode.stages_from_tasks(task_ids, encoder)
-    config = LoopConfig().validate()
+    config = LoopConfig(**({} if args.regrasps is None else {"regrasps": args.regrasps}))
+    config = config.validate()
     for b in args.batches:
         garments = sample_garments(args.seed, args.category, b, resolution=args.resolution)
         t0 = time.perf_counter()
@@ -73,7 +77,7 @@ def main(argv=None) -> int:
                 "vertices": int(max(g.num_vertices for g in garments)),
                 "first_call_s": round(first, 2), "seconds": round(sec, 3),
                 "seconds_per_garment": round(sec / b, 3),
-                "garments_per_min": round(60.0 * b / sec, 1)}
+                "garments_per_min": round(60.0 * b / sec, 1), "regrasps": config.regrasps}
         if args.oracle:
             t0 = time.perf_counter()
             episode.run_oracle(garments, task_ids)
