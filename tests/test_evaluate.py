@@ -64,7 +64,13 @@ def test_tables_are_the_means_of_their_episodes(quick_run):
     assert 0.0 <= e["iou"] <= 1.0
     # One stage (no-sleeve): the area after it is the final state's.
     assert e["stage_area_ratio"] == pytest.approx([e["area_ratio"]], abs=1e-9)
-    assert len(e["plans_per_stage"]) == 1 and 1 <= e["plans_per_stage"][0] <= 4
+    # (the default loop: up to max_replans plans in each of up to 1 + regrasps rounds)
+    from mfjax.control.closed_loop import LoopConfig
+    cfg = LoopConfig()
+    assert len(e["grasp_rounds_per_stage"]) == 1
+    assert 1 <= e["grasp_rounds_per_stage"][0] <= 1 + cfg.regrasps
+    assert len(e["plans_per_stage"]) == 1
+    assert 1 <= e["plans_per_stage"][0] <= cfg.max_replans * e["grasp_rounds_per_stage"][0]
     t3 = {r["method"] for r in read_csv(os.path.join(out, "table3.csv"))}
     assert t3 == {evaluate.MAIN, "Ours w/o closed loop"}
     t2_path = os.path.join(out, "table2.csv")

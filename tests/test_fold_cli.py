@@ -35,6 +35,7 @@ def test_fold_writes_the_gif_the_png_and_the_metrics(small_fold):
     assert m["success"] == (m["rectangularity"] >= t["min_rectangularity"]
                             and m["area_ratio"] <= t["max_area_ratio"])
     assert len(m["plans_per_stage"]) == 1
+    assert len(m["grasp_rounds_per_stage"]) == 1 and m["grasp_rounds_per_stage"][0] >= 1
 
 
 @pytest.mark.parametrize("argv, message", [
