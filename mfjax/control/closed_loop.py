@@ -277,7 +277,7 @@ class LoopTrace:
     contact_valid: jax.Array
     plans_used: jax.Array
     error_bits: jax.Array
-    rounds_used: Any = None
+    rounds_used: jax.Array
     arm: Any = None
     camera: Any = None
     plans: Any = None
@@ -392,6 +392,23 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
     regrasp_above = jnp.asarray(config.regrasp_motion if regrasp_motion is None
                                 else regrasp_motion, jnp.float32)
 
+    def camera_cloud(st, q, kk):
+        """The camera's partial cloud of the garment (points, count, overflow); with the
+        arms at joint angles q, the camera sees them, not the garment under them."""
+        occluders = None
+        if arm_mode:
+            caps = jax.vmap(lambda m, qq: robot.camera_capsules(arm_setup.arm, m, qq))(
+                arm_setup.mounts, q)
+            occluders = tuple(a.reshape((-1,) + a.shape[2:]) for a in caps)
+        return perception.observe(
+            camera, st.positions, model.faces, kk, num_points=point_ids.shape[0],
+            tile=config.camera_tile, face_mask=model.face_mask,
+            table_height=model.params.table_height, occluders=occluders)
+
+    def plan_motion(traj):
+        """Metres: the farthest any point moves over a plan [M, N, 3]."""
+        return jnp.max(jnp.linalg.norm(traj[-1] - traj[0], axis=-1))
+
     def run_stage(num_grippers, carry, stage_in):
         """One stage (plans, then release and settle). The stage's kind (`lower_half`,
         `stack_grasp`) is a traced flag, so consecutive stages of one gripper count are
@@ -405,16 +422,7 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
             kk, k_plan, k_cont = jax.random.split(kk, 3)
             ext_out = {}
             if camera_mode:
-                occluders = None
-                if arm_mode:  # The camera sees the arms, not the garment under them.
-                    caps = jax.vmap(lambda m, qq: robot.camera_capsules(arm_setup.arm, m, qq))(
-                        arm_setup.mounts, ext["q"])
-                    occluders = tuple(a.reshape((-1,) + a.shape[2:]) for a in caps)
-                pts, count, overflow = perception.observe(
-                    camera, st.positions, model.faces, jax.random.fold_in(k_plan, 1),
-                    num_points=point_ids.shape[0], tile=config.camera_tile,
-                    face_mask=model.face_mask, table_height=model.params.table_height,
-                    occluders=occluders)
+                pts, count, overflow = camera_cloud(st, ext.get("q"), jax.random.fold_in(k_plan, 1))
                 ext_out.update(points=pts, count=count, overflow=overflow)
                 if config.mode != "open_loop":  # (open loop indexes its first cloud)
                     # No fixed correspondence between two observations: the held grasp
@@ -426,7 +434,7 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
             last_frame = traj.shape[0] - 1
             # The k frames of a plan after its frame t.
             window = lambda plan, t: plan[jnp.clip(t + jnp.arange(1, k + 1), 0, last_frame)]
-            motion = jnp.max(jnp.linalg.norm(traj[-1] - traj[0], axis=-1))  # the new plan's
+            motion = plan_motion(traj)  # the new plan's
             keep = jnp.asarray(False)  # go on with the current plan, not the new one
             if config.tolerance_on:
                 # Keep executing the current plan while the garment follows it.
@@ -584,19 +592,6 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
         Returns (state, q_arm, the stage's outputs as one round's, rounds concatenated)."""
         rounds = 1 + config.regrasps
 
-        def observe_now(st, q, kk):
-            if camera_mode:
-                occluders = None
-                if arm_mode:  # the retreated arms may still hide some of the garment
-                    caps = jax.vmap(lambda m, qq: robot.camera_capsules(arm_setup.arm, m, qq))(
-                        arm_setup.mounts, q)
-                    occluders = tuple(a.reshape((-1,) + a.shape[2:]) for a in caps)
-                return perception.observe(
-                    camera, st.positions, model.faces, kk, num_points=point_ids.shape[0],
-                    tile=config.camera_tile, face_mask=model.face_mask,
-                    table_height=model.params.table_height, occluders=occluders)[0]
-            return st.positions[point_ids]
-
         # Per-round output buffers (shapes by tracing alone, no compilation).
         shapes = jax.eval_shape(lambda st, q: run_round(st, k_stage, q)[2], state, q_arm)
         buf = jax.tree.map(lambda a: jnp.zeros((rounds,) + a.shape, a.dtype), shapes)
@@ -612,8 +607,9 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
             st, q, o = run_round(st, k_round, q)
             buf = jax.tree.map(lambda b, a: b.at[j].set(a), buf, o)
             k_check = jax.random.fold_in(k_round, rounds + 1)
-            traj = _plan(planner, observe_now(st, q, k_check), emb, k_check)
-            need = jnp.max(jnp.linalg.norm(traj[-1] - traj[0], axis=-1)) > regrasp_above
+            # (the retreated arms may still hide some of the garment from the camera)
+            pts = camera_cloud(st, q, k_check)[0] if camera_mode else st.positions[point_ids]
+            need = plan_motion(_plan(planner, pts, emb, k_check)) > regrasp_above
             return j + 1, st, q, need, buf
 
         j, state, q_arm, _, buf = jax.lax.while_loop(
