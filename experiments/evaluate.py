@@ -97,6 +97,13 @@ def parse_args(argv=None):
                         "but the open loop's")
     p.add_argument("--regrasp-motion", type=float, default=None,
                    help="metres (LoopConfig.regrasp_motion; default: LoopConfig's)")
+    p.add_argument("--regrasp-length", type=float, default=None,
+                   help="also grasp again above this fraction of the garment's length "
+                        "(LoopConfig.regrasp_length; 0: off; default: LoopConfig's)")
+    p.add_argument("--contact-direction", choices=("on", "off"), default=None,
+                   help="turn each grasp's first segment to the contact model's direction "
+                        "(on) or follow the plan's path (off) (LoopConfig.contact_direction; "
+                        "default: LoopConfig's)")
     p.add_argument("--arm", action="store_true", help="Table IV (arms vs floating) also in --quick")
     p.add_argument("--no-arm", action="store_true", help="skip Table IV")
     p.add_argument("--arm-only", action="store_true",
@@ -127,6 +134,10 @@ def loop_switches(args, mode: str = "full") -> dict:
         out["regrasps"] = args.regrasps
     if getattr(args, "regrasp_motion", None) is not None:
         out["regrasp_motion"] = args.regrasp_motion
+    if getattr(args, "regrasp_length", None) is not None:
+        out["regrasp_length"] = args.regrasp_length
+    if getattr(args, "contact_direction", None) is not None:
+        out["contact_direction"] = args.contact_direction == "on"
     return out
 
 

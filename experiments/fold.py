@@ -45,6 +45,12 @@ def parse_args(argv=None):
                         "(default: LoopConfig's)")
     p.add_argument("--regrasp-motion", type=float, default=None,
                    help="metres (default: LoopConfig's)")
+    p.add_argument("--regrasp-length", type=float, default=None,
+                   help="also grasp again above this fraction of the garment's length "
+                        "(0: off; default: LoopConfig's)")
+    p.add_argument("--contact-direction", choices=("on", "off"), default=None,
+                   help="turn each grasp's first segment to the contact model's direction, or "
+                        "follow the plan's path (default: LoopConfig's)")
     p.add_argument("--robot", default="floating", choices=("floating", "arm"),
                    help="floating grippers, or two xArm6 arms executing them (drawn in the GIF)")
     p.add_argument("--observe", default="vertices", choices=("vertices", "camera"),
@@ -98,7 +104,10 @@ def main(argv=None) -> int:
     from mfjax.language import InstructionError
 
     rounds = {k: v for k, v in (("regrasps", args.regrasps),
-                                ("regrasp_motion", args.regrasp_motion)) if v is not None}
+                                ("regrasp_motion", args.regrasp_motion),
+                                ("regrasp_length", args.regrasp_length)) if v is not None}
+    if args.contact_direction is not None:
+        rounds["contact_direction"] = args.contact_direction == "on"
     if args.mode == "open_loop":  # one grasp round: a later one would observe and plan again
         rounds.setdefault("regrasps", 0)
     try:  # LoopConfig.validate bounds the loop's flags
@@ -108,7 +117,8 @@ def main(argv=None) -> int:
                             **rounds).validate()
     except ValueError as e:
         flag = ("--replan-tolerance" if "replan_tolerance" in str(e) else
-                "--regrasps / --regrasp-motion" if "regrasp" in str(e) else "--replan-frames")
+                "--regrasps / --regrasp-motion / --regrasp-length" if "regrasp" in str(e)
+                else "--replan-frames")
         return fail(f"{flag}: {e}")
     try:
         stages = episode.plan_stages(args.instruction, category)
@@ -124,7 +134,9 @@ def main(argv=None) -> int:
             "mode": config.mode, "replan_frames": config.replan_frames,
             "max_replans": config.max_replans, "robot": config.robot,
             "observe": config.observe, "replan_tolerance": config.replan_tolerance,
-            "regrasps": config.regrasps, "regrasp_motion": config.regrasp_motion}}, f, indent=2)
+            "regrasps": config.regrasps, "regrasp_motion": config.regrasp_motion,
+            "regrasp_length": config.regrasp_length,
+            "contact_direction": config.contact_direction}}, f, indent=2)
     print(f"{garment.name}: {garment.num_vertices} vertices; stages {stages.task_ids}", flush=True)
     # The oracle (the IoU's reference) compiles and runs in a second thread beside the
     # closed loop: XLA compiles on one core, so the two compilations overlap.

@@ -119,8 +119,24 @@ def test_regrasps_grasp_again_only_while_the_plan_still_moves(planner, garments,
             assert np.min(np.linalg.norm(obs[None] - c[:, None], axis=-1), axis=1).max() < 1e-4
             assert np.all(np.isfinite(fr))
             assert np.abs(fr[-1] - fr[per - 1]).max() > 1e-2, name
+    # regrasp_length: the threshold is also at most that fraction of the garment's length
+    # (the y extent of its first observation). With the metres threshold far above both
+    # motions, a fraction under both garments' motion / length grasps both again (as
+    # "both"), one over both leaves both done (as "none"); one compilation for the two.
+    start = np.asarray(episode.start_batch(garments)[1].positions)
+    length = np.array([np.ptp(start[b][episode.observation_ids(g.num_vertices, N, b)][:, 1])
+                       for b, g in enumerate(garments)])
+    ratio = motion / length
+    for frac, same_as in ((0.1 * ratio.min(), "both"), (10 * ratio.max(), "none")):
+        out = episode.run_closed_loop(planner, garments, stages, seed=0, config=cfg.replace(
+            regrasp_motion=float(10 * motion.max()), regrasp_length=float(frac)))
+        np.testing.assert_array_equal(out["trace"].rounds_used, runs[same_as]["trace"].rounds_used)
+        np.testing.assert_allclose(out["final"], runs[same_as]["final"], atol=2e-4)
+    fn = episode._loop_fn(tuple(stages.grippers),
+                          episode._program_config(cfg.replace(regrasp_length=0.5)))
+    assert fn._cache_size() == 1
     for bad in (dict(regrasps=-1), dict(regrasps=1, regrasp_motion=0.0),
-                dict(regrasps=1, mode="open_loop")):
+                dict(regrasps=1, regrasp_length=-0.1), dict(regrasps=1, mode="open_loop")):
         with pytest.raises(ValueError, match="regrasp"):
             LOOP.replace(**bad).validate()
 

@@ -129,7 +129,7 @@ def test_batch_does_not_mix_garments(planner, garments, stages, arm_run):
     fn = episode._hardware_loop_fn((2,), config)
     final, trace = fn(planner, model, state, jnp.asarray(ids), jnp.asarray(stages.embeddings),
                       jnp.asarray([True]), keys, jnp.zeros(1), jnp.zeros(1, bool),
-                      jnp.float32(ARM.regrasp_motion),
+                      jnp.asarray([ARM.regrasp_motion, ARM.regrasp_length], jnp.float32),
                       mounts, q_park,
                       camera)
     for b, g in enumerate(garments):

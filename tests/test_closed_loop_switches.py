@@ -86,6 +86,33 @@ def test_finish_plan_carries_the_last_plan_to_its_end(planner, garments, stages)
         np.testing.assert_allclose(gained, path(1.0) - path(k / 20), atol=2e-4)
 
 
+def test_contact_direction_off_follows_the_planned_path(planner, garments, stages, alone):
+    """With contact_direction=False the first segment's grippers follow the plan's path of
+    their contacts (the moving planner's (0, 0.2 u, 0.1 sin(pi u)) times the observed
+    cloud's radius at frame f = 20 u) to its frame k; with it on (`alone`), the path's end
+    is turned to the contact model's direction, so the grasped points end elsewhere. (A
+    gripper grabs where it is at the end of its first step, 1 / steps_per_frame of the
+    way to the first waypoint, so a held point trails its gripper by that much.)"""
+    k = LOOP.replan_frames
+    off = episode.run_closed_loop(planner, garments[:1], stages, seed=0,
+                                  config=LOOP.replace(contact_direction=False))
+    ids = off["point_ids"][0]
+    tr = off["trace"]
+    np.testing.assert_array_equal(tr.contacts[0, 0, 0], alone["trace"].contacts[0, 0, 0])
+    grasped = tr.contacts[0, 0, 0][tr.contact_valid[0, 0, 0]]
+    assert len(grasped) > 0
+    model, state = episode.start_batch(garments[:1])
+    obs = np.asarray(state.positions)[0][ids]  # the first observation (layers separated)
+    scale = np.max(np.linalg.norm(obs - obs.mean(0), axis=-1))
+    path = lambda f: scale * np.array([0.0, 0.2 * f / 20, 0.1 * np.sin(np.pi * f / 20)])
+    want = path(k) - path(1) / LOOP.steps_per_frame
+    for c in grasped:
+        v = ids[np.argmin(np.linalg.norm(obs - c, axis=-1))]
+        np.testing.assert_allclose(off["frames"][0, k - 1, v] - c, want, atol=2e-4)
+        turned = alone["frames"][0, k - 1, v] - c
+        assert np.linalg.norm(turned - want) > 1e-3, "the direction turned nothing"
+
+
 def test_replan_tolerance_keeps_a_followed_plan_and_replans_a_left_one(planner, garments, stages,
                                                                       alone):
     """replan_tolerance: a tolerance no execution meets re-plans every segment, as the

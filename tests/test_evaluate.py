@@ -142,6 +142,12 @@ def test_loop_switch_flags_map_to_the_loop_config():
     args = evaluate.parse_args(["--out", "/tmp/unused", "--regrasps", "0", "--regrasp-motion", "0.5"])
     assert evaluate.loop_switches(args, "no_contact") == {"regrasps": 0, "regrasp_motion": 0.5}
     assert "regrasps" not in evaluate.loop_switches(args, "open_loop")
+    assert "regrasp_length" not in switches() and "contact_direction" not in switches()
+    got = switches("--regrasp-length", "0.8", "--contact-direction", "off")
+    assert got == {"regrasp_length": 0.8, "contact_direction": False}
+    assert switches("--contact-direction", "on")["contact_direction"] is True
+    with pytest.raises(SystemExit):
+        switches("--contact-direction", "sideways")
     from mfjax.control.closed_loop import LoopConfig
     LoopConfig(**evaluate.ABLATIONS["Ours w/o closed loop"]).validate()  # no grasp rounds
 

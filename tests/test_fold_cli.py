@@ -46,6 +46,7 @@ def test_fold_writes_the_gif_the_png_and_the_metrics(small_fold):
     (["--category", "pants", "--replan-frames", "0"], "--replan-frames: replan_frames must be"),
     (["--category", "pants", "--replan-frames", "25"], "replan_frames must be in 1..20"),
     (["--category", "pants", "--replan-tolerance", "-0.1"], "--replan-tolerance: replan_tolerance must be"),
+    (["--category", "pants", "--regrasp-length", "-0.5"], "--regrasp-length: LoopConfig.regrasp_length must be"),
     (["--category", "pants", "--replan-tolerance", "0.05", "--mode", "open_loop"],
      '--replan-tolerance: replan_tolerance needs mode="full"'),
 ])

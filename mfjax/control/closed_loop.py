@@ -137,6 +137,19 @@ class LoopConfig:
       test draw; every top's cell measured stayed as it was (32 garments a cell).
     regrasp_motion: metres; the plan motion above which a stage grasps again (`regrasps`;
       between the misses' 1.0 m and the successes' 0.6 m above).
+    regrasp_length: with `regrasps`, the threshold is also at most this fraction of the
+      garment's length (the y extent of its first observation, waist or collar to hem);
+      0 (the default) turns it off. Shorts are 0.36-0.50 m long, so their plans never
+      pass 0.8 m. Session 25 (test draw, 32 held-out pants, resolution 2000, CPU): after
+      the bottom-up fold the check plan moved 0.38-0.55 m (0.70-1.52 lengths) in the three
+      shorts that missed on area with one leg left behind, at most 0.30 m (0.66 lengths)
+      in the successes, 0.03 m in every pair of trousers.
+    contact_direction: each grasp's first segment ends along the contact model's
+      direction (at the plan's length; on, the default) or follows the plan's path of the
+      grasped point (off). Session 25 (resolution 2000, the test draw's shorts): the first
+      segment with the direction left the leg fold's hem 2-5 cm below the other leg's
+      (the oracle's within 1 cm), which the bottom-up grasp at the lowest corners then
+      half misses.
     record_plans: keep each stage's first plan (the CVAE's trajectory from the stage's
       first observation) in `LoopTrace.plans` (off by default: the trace stays small and
       the default loop compiles as before).
@@ -160,6 +173,8 @@ class LoopConfig:
     replan_tolerance: float | tuple[float, ...] = struct.field(pytree_node=False, default=0.0)
     regrasps: int = struct.field(pytree_node=False, default=1)
     regrasp_motion: float = struct.field(pytree_node=False, default=0.8)
+    regrasp_length: float = struct.field(pytree_node=False, default=0.0)
+    contact_direction: bool = struct.field(pytree_node=False, default=True)
 
     def validate(self) -> "LoopConfig":
         if self.mode not in MODES:
@@ -193,6 +208,9 @@ class LoopConfig:
         if self.regrasps and not self.regrasp_motion > 0.0:
             raise ValueError(f"LoopConfig.regrasp_motion must be > 0 (metres), got "
                              f"{self.regrasp_motion}")
+        if not self.regrasp_length >= 0.0:
+            raise ValueError(f"LoopConfig.regrasp_length must be >= 0 (a fraction of the "
+                             f"garment's length; 0 = off), got {self.regrasp_length}")
         if self.regrasps and self.mode == "open_loop":
             raise ValueError('LoopConfig.regrasps: a grasp round after the first observes and '
                              'plans again, which the open loop does not; set regrasps=0 with '
@@ -326,7 +344,7 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
                      config: LoopConfig = LoopConfig(),
                      stage_lower_half: Sequence[bool] | None = None,
                      arm_setup=None, camera=None, stage_tolerances=None,
-                     stage_stack_grasp=None, regrasp_motion=None):
+                     stage_stack_grasp=None, regrasp_motion=None, regrasp_length=None):
     """Folds one garment through its stages in closed loop.
 
     Args:
@@ -352,6 +370,8 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
         compilation (`episode` passes the flags).
       regrasp_motion: float (may be traced), metres, in place of `config.regrasp_motion`
         (with `config.regrasps`), so loops that differ only in it share one compilation.
+      regrasp_length: float (may be traced), in place of `config.regrasp_length`'s value
+        (`config.regrasp_length > 0` still says whether it is on), likewise.
     Returns:
       (final ClothState, LoopTrace).
     """
@@ -391,6 +411,8 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
         stack_flags = stack_grasp_flags(config, lower_flags)
     regrasp_above = jnp.asarray(config.regrasp_motion if regrasp_motion is None
                                 else regrasp_motion, jnp.float32)
+    regrasp_frac = jnp.asarray(config.regrasp_length if regrasp_length is None
+                               else regrasp_length, jnp.float32)
 
     def camera_cloud(st, q, kk):
         """The camera's partial cloud of the garment (points, count, overflow); with the
@@ -404,6 +426,16 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
             camera, st.positions, model.faces, kk, num_points=point_ids.shape[0],
             tile=config.camera_tile, face_mask=model.face_mask,
             table_height=model.params.table_height, occluders=occluders)
+
+    if config.regrasps and config.regrasp_length > 0.0:
+        # The garment's length as it first lies (its y extent, waist or collar to hem: the
+        # axis of the lower-half rule), from the first observation: with regrasp_length
+        # a small garment's threshold scales with it.
+        first = (camera_cloud(state, arm_setup.q_park if arm_mode else None,
+                              jax.random.fold_in(key, 7))[0]
+                 if camera_mode else state.positions[point_ids])
+        length = jnp.max(first[:, 1]) - jnp.min(first[:, 1])
+        regrasp_above = jnp.minimum(regrasp_above, regrasp_frac * length)
 
     def plan_motion(traj):
         """Metres: the farthest any point moves over a plan [M, N, 3]."""
@@ -507,7 +539,7 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
             p0 = pts[idx]  # [2, 3]
             disp = path[:, -1] - p0
             length = jnp.linalg.norm(disp, axis=-1, keepdims=True)
-            use_dir = (r == 0) & (config.mode != "no_contact")
+            use_dir = (r == 0) & (config.mode != "no_contact") & config.contact_direction
             d_end = jnp.where(use_dir, c.direction * length, disp)
             blend = (jnp.arange(1, k + 1, dtype=jnp.float32) / k)[None, :, None]
             way = path + blend * (d_end - disp)[:, None, :]

@@ -94,13 +94,15 @@ def _loop_fn(stage_grippers: tuple[int, ...], config: LoopConfig):
     """The batched loop `fn(planner, model, state, point_ids, emb, lower_half, keys,
     tolerances, stack, regrasp)`; `lower_half` (bool [S]), `tolerances` (float32 [S], each
     stage's replan tolerance), `stack` (bool [S], the stages that pinch the stack) and
-    `regrasp` (float32 [], the regrasp motion) are arguments, so stage plans that differ
-    only in which stages are bottom-up, or configs only in tolerance values, grasp_stack
-    True / "bottom_up" or regrasp_motion (`_program_config`), share one compilation."""
+    `regrasp` (float32 [2]: the regrasp motion and length fraction) are arguments, so stage
+    plans that differ only in which stages are bottom-up, or configs only in tolerance
+    values, grasp_stack True / "bottom_up", regrasp_motion or regrasp_length's value
+    (`_program_config`), share one compilation."""
     def one(planner, model, state, point_ids, emb, lower_half, key, tolerances, stack, regrasp):
         return fold_closed_loop(planner, model, state, point_ids, emb, stage_grippers, key,
                                 config, lower_half, stage_tolerances=tolerances,
-                                stage_stack_grasp=stack, regrasp_motion=regrasp)
+                                stage_stack_grasp=stack, regrasp_motion=regrasp[0],
+                                regrasp_length=regrasp[1])
     return jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0, None, None, 0, None, None, None)))
 
 
@@ -110,7 +112,8 @@ def _program_config(config: LoopConfig) -> LoopConfig:
     stays in the key."""
     return config.replace(replan_tolerance=1.0 if config.tolerance_on else 0.0,
                           grasp_stack=bool(config.grasp_stack),
-                          regrasp_motion=LoopConfig.regrasp_motion)
+                          regrasp_motion=LoopConfig.regrasp_motion,
+                          regrasp_length=1.0 if config.regrasp_length > 0.0 else 0.0)
 
 
 @functools.lru_cache(maxsize=None)
@@ -134,7 +137,7 @@ def _hardware_loop_fn(stage_grippers: tuple[int, ...], config: LoopConfig):
         return fold_closed_loop(planner, model, state, point_ids, emb, stage_grippers, key,
                                 config, lower_half, arm_setup=setup, camera=camera,
                                 stage_tolerances=tolerances, stage_stack_grasp=stack,
-                                regrasp_motion=regrasp)
+                                regrasp_motion=regrasp[0], regrasp_length=regrasp[1])
     return jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0, None, None, 0, None, None, None, 0, 0,
                                           None)))
 
@@ -234,7 +237,7 @@ def run_closed_loop(planner: Planner, garments: Sequence, stages: StagePlan, see
     config.validate()  # (the compiled loop's key no longer holds the tolerance's values)
     tolerances = jnp.asarray(config.stage_tolerances(len(stages.grippers)))
     stack = stack_grasp_flags(config, lower_half)
-    regrasp = jnp.float32(config.regrasp_motion)
+    regrasp = jnp.asarray([config.regrasp_motion, config.regrasp_length], jnp.float32)
     if config.robot == "floating" and config.observe == "vertices":
         fn = _loop_fn(tuple(stages.grippers), _program_config(config))
         final, trace = fn(planner, model, state, jnp.asarray(ids), jnp.asarray(stages.embeddings),
