@@ -176,3 +176,13 @@ def stack_height(points: jax.Array, xy: jax.Array, radius: float) -> jax.Array:
     the top of the cloth stack there (the table, 0, where there is none)."""
     d2 = jnp.sum((points[:, :2] - xy) ** 2, axis=-1)
     return jnp.max(jnp.where(d2 < radius**2, points[:, 2], 0.0))
+
+
+def sequential_unroll() -> int:
+    """`unroll` for the long sequential `fori_loop`s (farthest point sampling, greedy
+    grouping): 1 on the CPU, 16 on accelerators. On a GPU each loop iteration ends with a
+    device-to-host copy of the loop condition: an H100 profile of the 160-sample contact
+    ensemble (session 25) showed 775 such copies per call, about 6600 kernel launches for
+    8.6 ms of device time; unrolled 16 times, a loop of n steps syncs about n / 16 times.
+    The CPU has no such wait, and unrolling there only lengthens compilation."""
+    return 1 if jax.default_backend() == "cpu" else 16

@@ -469,3 +469,34 @@ def test_normalize_cloud():
     np.testing.assert_allclose(xyz, pn, atol=1e-5)
     np.testing.assert_allclose(float(s), s2, rtol=1e-5)
     np.testing.assert_allclose(np.asarray(xyz) * float(s) + np.asarray(c), pts, atol=1e-5)
+
+
+def test_accelerators_unrolled_loops_give_the_same_results(monkeypatch):
+    """FPS and the greedy grouping unroll their loops on accelerators
+    (`geometry.sequential_unroll`); on the CPU forced to the accelerators' unroll, they
+    return what the plain loops return (fresh functions, so nothing comes from a cache)."""
+    from mfjax import geometry
+    from mfjax.models import pointnet2 as pn2
+    rng = np.random.default_rng(11)
+    cloud = rng.uniform(-1, 1, (300, 3)).astype(np.float32)
+    m = 120
+    pos = rng.normal(size=(m, 3)).astype(np.float32)
+    dirs = rng.normal(size=(m, 3)).astype(np.float32)
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    valid = rng.random(m) < 0.9
+    sid = (np.arange(m) // 2).astype(np.int32)
+
+    def run():
+        fps = jax.jit(lambda p: pn2.farthest_point_sample(p, 64, jax.random.key(1)))
+        group = jax.jit(lambda p, d, v: ct.greedy_group(p, d, v, 0.8, 1.0))
+        group_sid = jax.jit(lambda p, d, v, s: ct.greedy_group(p, d, v, 0.8, 1.0, s))
+        return [np.asarray(a) for a in (fps(cloud), *group(pos, dirs, valid),
+                                       *group_sid(pos, dirs, valid, sid))]
+
+    assert geometry.sequential_unroll() == 1  # the CPU's
+    plain = run()
+    monkeypatch.setattr(geometry, "sequential_unroll", lambda: 16)
+    unrolled = run()
+    for a, b in zip(plain, unrolled):
+        np.testing.assert_array_equal(a, b)
+    assert len(set(plain[0].tolist())) == 64 and plain[2].max() >= 2

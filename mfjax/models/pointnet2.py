@@ -26,6 +26,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from mfjax import geometry
+
 _BIG = 1e10
 
 
@@ -92,7 +94,8 @@ def farthest_point_sample(
         nxt = jnp.argmax(min_d).astype(jnp.int32)
         return idx.at[i].set(nxt), min_d, nxt
 
-    idx, _, _ = jax.lax.fori_loop(1, num_samples, body, (idx, min_d, first))
+    idx, _, _ = jax.lax.fori_loop(1, num_samples, body, (idx, min_d, first),
+                                  unroll=geometry.sequential_unroll())
     return idx
 
 
