@@ -148,9 +148,9 @@ class LoopConfig:
       direction (at the plan's length; on, the default) or follows the plan's path of the
       grasped point (off). Session 25 (resolution 2000, the test draw's 11 shorts): the
       loop's leg fold leaves the folded leg's hem 2-5 cm below the other leg's (the
-      oracle's within 1 cm), which the bottom-up grasp at the lowest corners then half
+      oracle's within 2 cm), which the bottom-up grasp at the lowest corners then half
       misses. The CVAE's first plan already ends the folded cuff up to 4.5 cm below its
-      mirror position (at resolution 600, above it); turning to the direction moves that
+      mirror position (at resolution 600 mostly above it); turning to the direction moves that
       end by -3 to +3 cm more; with it off the cuffs ended 2.6-7.5 cm low after the
       release, so the switch alone does not align the hems.
     record_plans: keep each stage's first plan (the CVAE's trajectory from the stage's
