@@ -141,7 +141,7 @@ class LoopConfig:
       garment's length (the y extent of its first observation, waist or collar to hem);
       0 (the default) turns it off. Shorts are 0.36-0.50 m long, so their plans never
       pass 0.8 m. Session 25 (test draw, 32 held-out pants, resolution 2000, CPU): after
-      the bottom-up fold the check plan moved 0.38-0.55 m (0.70-1.52 lengths) in the three
+      the bottom-up fold the check plan moved 0.38-0.55 m (1.0-1.52 lengths) in the three
       shorts that missed on area with one leg left behind, at most 0.30 m (0.66 lengths)
       in the successes, 0.03 m in every pair of trousers.
     contact_direction: each grasp's first segment ends along the contact model's
