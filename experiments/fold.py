@@ -103,18 +103,18 @@ def main(argv=None) -> int:
     from mfjax.control.closed_loop import LoopConfig, replans_for
     from mfjax.language import InstructionError
 
-    rounds = {k: v for k, v in (("regrasps", args.regrasps),
-                                ("regrasp_motion", args.regrasp_motion),
-                                ("regrasp_length", args.regrasp_length)) if v is not None}
+    switches = {k: v for k, v in (("regrasps", args.regrasps),
+                                  ("regrasp_motion", args.regrasp_motion),
+                                  ("regrasp_length", args.regrasp_length)) if v is not None}
     if args.contact_direction is not None:
-        rounds["contact_direction"] = args.contact_direction == "on"
+        switches["contact_direction"] = args.contact_direction == "on"
     if args.mode == "open_loop":  # one grasp round: a later one would observe and plan again
-        rounds.setdefault("regrasps", 0)
+        switches.setdefault("regrasps", 0)
     try:  # LoopConfig.validate bounds the loop's flags
         config = LoopConfig(mode=args.mode, replan_frames=args.replan_frames,
                             max_replans=replans_for(args.replan_frames), robot=args.robot,
                             observe=args.observe, replan_tolerance=args.replan_tolerance,
-                            **rounds).validate()
+                            **switches).validate()
     except ValueError as e:
         flag = ("--replan-tolerance" if "replan_tolerance" in str(e) else
                 "--regrasps / --regrasp-motion / --regrasp-length" if "regrasp" in str(e)

@@ -414,8 +414,6 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
         stack_flags = stack_grasp_flags(config, lower_flags)
     regrasp_above = jnp.asarray(config.regrasp_motion if regrasp_motion is None
                                 else regrasp_motion, jnp.float32)
-    regrasp_frac = jnp.asarray(config.regrasp_length if regrasp_length is None
-                               else regrasp_length, jnp.float32)
 
     def camera_cloud(st, q, kk):
         """The camera's partial cloud of the garment (points, count, overflow); with the
@@ -438,7 +436,9 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
                               jax.random.fold_in(key, 7))[0]
                  if camera_mode else state.positions[point_ids])
         length = jnp.max(first[:, 1]) - jnp.min(first[:, 1])
-        regrasp_above = jnp.minimum(regrasp_above, regrasp_frac * length)
+        frac = jnp.asarray(config.regrasp_length if regrasp_length is None
+                           else regrasp_length, jnp.float32)
+        regrasp_above = jnp.minimum(regrasp_above, frac * length)
 
     def plan_motion(traj):
         """Metres: the farthest any point moves over a plan [M, N, 3]."""
