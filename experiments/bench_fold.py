@@ -34,7 +34,54 @@ def parse_args(argv=None):
     p.add_argument("--regrasps", type=int, default=None,
                    help="LoopConfig.regrasps (default: LoopConfig's); under vmap a batch runs "
                         "a stage's second round when any of its garments needs one")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="a LoopConfig field, e.g. --set replan_frames=10 (repeatable)")
+    p.add_argument("--stretch-solver", choices=("gauss_seidel", "jacobi"), default=None,
+                   help="SimParams.stretch_solver (default: SimParams')")
+    p.add_argument("--profile", metavar="DIR",
+                   help="also trace one more call with jax.profiler into DIR and add its "
+                        "device time and top kernels to the line")
     return p.parse_args(argv)
+
+
+def loop_overrides(pairs) -> dict:
+    """`--set FIELD=VALUE` pairs as LoopConfig keyword arguments (values parsed as Python
+    literals, else kept as strings); unknown fields are refused with their name."""
+    import ast
+    import dataclasses
+    from mfjax.control.closed_loop import LoopConfig
+    fields = {f.name for f in dataclasses.fields(LoopConfig)}
+    out = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or key not in fields:
+            raise SystemExit(f"--set {pair!r}: expected FIELD=VALUE with FIELD one of "
+                             f"LoopConfig's fields {sorted(fields)}")
+        try:
+            out[key] = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            out[key] = value
+    return out
+
+
+def profile_call(call, trace_dir: str, summarise) -> dict:
+    """One `call()` under `jax.profiler.trace`: its wall seconds beside the device time
+    and top kernels of its trace (so host-bound time shows as wall >> device)."""
+    import glob
+    import gzip
+    import jax
+    t0 = time.perf_counter()
+    with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
+        call()
+    wall = time.perf_counter() - t0
+    files = sorted(glob.glob(f"{trace_dir}/**/perfetto_trace.json.gz", recursive=True))
+    if not files:
+        raise RuntimeError(f"no perfetto trace written under {trace_dir}")
+    with gzip.open(files[-1]) as f:
+        trace = json.load(f)
+    summary = summarise(trace["traceEvents"] if isinstance(trace, dict) else trace, top=25)
+    summary["wall_s"] = round(wall, 2)
+    return summary
 
 
 def main(argv=None) -> int:
@@ -57,19 +104,29 @@ def main(argv=None) -> int:
     planner = episode.load_planner(args.cvae, args.contact)
     task_ids = list(stages_for(args.category))
     stages = episode.stages_from_tasks(task_ids, encoder)
-    config = LoopConfig(**({} if args.regrasps is None else {"regrasps": args.regrasps}))
-    config = config.validate()
+    over = loop_overrides(args.set)
+    if args.regrasps is not None:
+        over["regrasps"] = args.regrasps
+    try:
+        config = LoopConfig(**over).validate()
+    except (TypeError, ValueError) as e:
+        raise SystemExit(f"--set / --regrasps: {e}")
+    sim_params = None
+    if args.stretch_solver:
+        from mfjax import sim
+        sim_params = sim.SimParams(stretch_solver=args.stretch_solver)
     for b in args.batches:
         garments = sample_garments(args.seed, args.category, b, resolution=args.resolution)
         t0 = time.perf_counter()
         # run_closed_loop returns host arrays, so each call's time includes its completion.
-        episode.run_closed_loop(planner, garments, stages, seed=args.seed, config=config)
+        episode.run_closed_loop(planner, garments, stages, seed=args.seed, config=config,
+                                sim_params=sim_params)
         first = time.perf_counter() - t0
         times = []
         for r in range(args.repeats):
             t0 = time.perf_counter()
             episode.run_closed_loop(planner, garments, stages, seed=args.seed + 1 + r,
-                                    config=config)
+                                    config=config, sim_params=sim_params)
             times.append(time.perf_counter() - t0)
         sec = statistics.median(times)
         line = {"device": device, "what": "closed_loop", "category": args.category,
@@ -77,7 +134,9 @@ def main(argv=None) -> int:
                 "vertices": int(max(g.num_vertices for g in garments)),
                 "first_call_s": round(first, 2), "seconds": round(sec, 3),
                 "seconds_per_garment": round(sec / b, 3),
-                "garments_per_min": round(60.0 * b / sec, 1), "regrasps": config.regrasps}
+                "garments_per_min": round(60.0 * b / sec, 1), "regrasps": config.regrasps,
+                "loop_overrides": {k: v for k, v in over.items()},
+                "stretch_solver": (sim_params.stretch_solver if sim_params else "default")}
         if args.oracle:
             t0 = time.perf_counter()
             episode.run_oracle(garments, task_ids)
@@ -85,6 +144,12 @@ def main(argv=None) -> int:
             t0 = time.perf_counter()
             episode.run_oracle(garments, task_ids)
             line["oracle_seconds"] = round(time.perf_counter() - t0, 3)
+        if args.profile:
+            from experiments.bench_sim import kernel_summary
+            line["profile"] = profile_call(
+                lambda: episode.run_closed_loop(planner, garments, stages, seed=args.seed,
+                                                config=config, sim_params=sim_params),
+                f"{args.profile}/b{b}", kernel_summary)
         print(json.dumps(line), flush=True)
     return 0
 

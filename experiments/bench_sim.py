@@ -197,6 +197,8 @@ def main(argv=None):
                        "--solvers and print the oracle success; skips the speed runs")
   ap.add_argument("--solvers", default="jacobi,gauss_seidel")
   ap.add_argument("--resolution", type=int, default=600, help="vertices per garment (--oracle)")
+  ap.add_argument("--self-collision", choices=("both", "on", "off"), default="both",
+                  help="time the rollouts with self-collision on, off, or both (default)")
   ap.add_argument("--profile", metavar="DIR",
                   help="also trace one more rollout per configuration into DIR and add the "
                        "device time per kernel (the 40 largest) to its line")
@@ -210,8 +212,11 @@ def main(argv=None):
   steps = args.steps or (30 if args.quick else 60)
   params = sim.SimParams(stretch_solver=args.stretch_solver)
   ours = {}
+  if args.vs_mujoco and args.self_collision != "both":
+    ap.error("--vs-mujoco compares both settings; leave --self-collision at both")
+  modes = {"both": (False, True), "on": (True,), "off": (False,)}[args.self_collision]
   for b in batches:
-    for sc in (False, True):
+    for sc in modes:
       r = bench_ours(b, steps, sc, args.garments, args.side, params, profile=args.profile)
       ours[(b, sc)] = r
       print(json.dumps(r), flush=True)

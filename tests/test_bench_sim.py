@@ -1,5 +1,6 @@
-"""experiments.bench_sim's kernel breakdown (--profile)."""
+"""experiments.bench_sim's kernel breakdown (--profile) and the benchmarks' flags."""
 
+import pytest
 import collections
 
 import jax
@@ -38,3 +39,23 @@ def test_profile_run_reads_the_trace_it_wrote(tmp_path):
     assert out["launches"] == 0
   else:
     assert out["launches"] > 0 and out["device_ms"] > 0
+
+
+def test_bench_fold_loop_overrides_parse_and_refuse_unknown_fields():
+  from experiments.bench_fold import loop_overrides
+  from mfjax.control.closed_loop import LoopConfig
+  over = loop_overrides(["replan_frames=10", "contact_direction=False", "mode=open_loop",
+                         "regrasp_length=0.8"])
+  assert over == {"replan_frames": 10, "contact_direction": False, "mode": "open_loop",
+                  "regrasp_length": 0.8}
+  assert LoopConfig(**{k: v for k, v in over.items() if k != "mode"}).replan_frames == 10
+  with pytest.raises(SystemExit, match="not_a_field"):
+    loop_overrides(["not_a_field=1"])
+  with pytest.raises(SystemExit, match="FIELD=VALUE"):
+    loop_overrides(["replan_frames"])
+
+
+def test_bench_sim_refuses_mujoco_comparison_with_one_setting():
+  from experiments import bench_sim
+  with pytest.raises(SystemExit):
+    bench_sim.main(["--vs-mujoco", "--self-collision", "on"])

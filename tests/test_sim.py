@@ -366,3 +366,36 @@ def test_coloured_sweep_matches_sequential_numpy_projection():
     np.testing.assert_allclose(np.asarray(lam), lr, rtol=1e-4, atol=1e-9)
   with pytest.raises(ValueError, match="stretch_solver"):
     sim.SimParams(stretch_solver="sor").validate()
+
+
+def test_take_columns_equals_the_2d_gather_without_transposes():
+  """`stretch.take_columns` is a[:, j] (checked against NumPy, alone and under vmap), and
+  under jit(vmap) it compiles to gathers with no transpose (a[:, j] needs one per gather
+  with XLA's default flags: its canonical gather writes [V, 3] rows; the reason the
+  helper exists)."""
+  from mfjax.sim.stretch import take_columns
+  rng = np.random.default_rng(3)
+  a = rng.normal(size=(4, 3, 50)).astype(np.float32)
+  j = rng.integers(0, 50, size=(4, 6, 50)).astype(np.int32)
+  want = np.stack([a[b][:, j[b]] for b in range(4)])          # [4, 3, 6, 50]
+  np.testing.assert_array_equal(np.asarray(take_columns(jnp.asarray(a[0]), jnp.asarray(j[0, 2]))),
+                                a[0][:, j[0, 2]])
+
+  got = jax.jit(jax.vmap(lambda x, ids: jnp.stack(
+      [take_columns(x, ids[k]) for k in range(ids.shape[0])], axis=1)))(a, j)
+  np.testing.assert_array_equal(np.asarray(got), want)
+
+  # The solver's pattern: gathered columns summed slot by slot.
+  def flat(x, ids):
+    return sum(take_columns(x, ids[k]) - x for k in range(ids.shape[0]))
+
+  def plain(x, ids):
+    return sum(x[:, ids[k]] - x for k in range(ids.shape[0]))
+
+  np.testing.assert_allclose(np.asarray(jax.jit(jax.vmap(flat))(a, j)),
+                             np.asarray(jax.jit(jax.vmap(plain))(a, j)), rtol=0, atol=0)
+  hlo = jax.jit(jax.vmap(flat)).lower(a, j).compile().as_text()
+  assert hlo.count(" gather(") >= 1
+  # (Whether a[:, j]'s transposes stay separate ops depends on XLA's CPU flags, which the
+  # suite's conftest changes; the flat gather has none either way.)
+  assert hlo.count("transpose(") == 0

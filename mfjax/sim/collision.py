@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.custom_batching import custom_vmap
 
-from mfjax.sim.stretch import safe_norm
+from mfjax.sim.stretch import safe_norm, take_columns
 
 _COORD_BITS = 10
 _COORD_HALF = 1 << (_COORD_BITS - 1)
@@ -248,14 +248,14 @@ def _build_lists_impl(x, vertex_mask, exclude_nbr, cutoff, cell_capacity, neighb
 
 def _slot_correction(x, disp, w, j, mask, distance, friction):
   """One slot of `collision_corrections`: (dx [3, V], count [V]) from partners j [V]."""
-  d = x - x[:, j]                                  # [3, V]
+  d = x - take_columns(x, j)                       # [3, V]
   dist = safe_norm(d, axis=0)
   pen = distance - dist
   wsum = w + w[j]
   active = mask & (pen > 0.0) & (wsum > 0.0)
   share = jnp.where(active, w / jnp.where(active, wsum, 1.0), 0.0)
   n = d / dist[None]
-  rel = disp - disp[:, j]
+  rel = disp - take_columns(disp, j)
   rel_t = rel - jnp.sum(rel * n, axis=0, keepdims=True) * n
   t_len = safe_norm(rel_t, axis=0)
   frac = jnp.minimum(1.0, friction * jnp.maximum(pen, 0.0) / t_len)

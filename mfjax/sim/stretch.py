@@ -27,6 +27,21 @@ def safe_norm(v: jax.Array, axis: int = -1, keepdims: bool = False) -> jax.Array
   return jnp.sqrt(jnp.maximum(jnp.sum(v * v, axis=axis, keepdims=keepdims), _TINY))
 
 
+def take_columns(a: jax.Array, j: jax.Array) -> jax.Array:
+  """a[:, j] for a [R, V] (structure of arrays) and ids j int32 [V], as one 1-D gather
+  from the flattened array.
+
+  Under `vmap`, XLA puts a 2-D gather a[:, j] in its canonical form: it gathers [V, R]
+  rows and transposes them back to [R, V], one transpose per gather. With batch 1024
+  those transposes were the simulator's largest kernel on an H100 (15 % of its time);
+  gathering R * V scalars at j + r * V writes [R, V] directly (on the 2-core CPU the
+  six-slot pass of a 64-garment batch also ran 1.5x faster).
+  """
+  r, v = a.shape
+  offsets = (jnp.arange(r, dtype=j.dtype) * v)[:, None]
+  return a.reshape(r * v)[j[None] + offsets]
+
+
 def distance_corrections(x: jax.Array, w: jax.Array, nbr: jax.Array, rest: jax.Array,
                          mask: jax.Array, alpha_tilde: jax.Array,
                          lam: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
@@ -54,7 +69,7 @@ def distance_corrections(x: jax.Array, w: jax.Array, nbr: jax.Array, rest: jax.A
   free = w > 0.0
   for k in range(nbr.shape[0]):
     j = nbr[k]
-    d = x[:, j] - x                                # [3, V]
+    d = take_columns(x, j) - x                     # [3, V]
     dist = safe_norm(d, axis=0)
     c = dist - rest[k]
     denom = w + w[j] + alpha_tilde
@@ -195,7 +210,7 @@ def coloured_sweep(x: jax.Array, w: jax.Array, nbr: jax.Array, rest: jax.Array,
   lams = []
   for k in range(nbr.shape[0]):
     j = nbr[k]
-    d = x[:, j] - x
+    d = take_columns(x, j) - x
     dist = safe_norm(d, axis=0)
     c = dist - rest[k]
     soft = (c < 0.0) & (compression_tilde > 0.0)
