@@ -1,11 +1,11 @@
 """experiments.bench_sim's kernel breakdown (--profile) and the benchmarks' flags."""
 
-import pytest
 import collections
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from experiments.bench_sim import kernel_summary, profile_run
 
