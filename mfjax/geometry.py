@@ -178,6 +178,19 @@ def stack_height(points: jax.Array, xy: jax.Array, radius: float) -> jax.Array:
     return jnp.max(jnp.where(d2 < radius**2, points[:, 2], 0.0))
 
 
+def searchsorted(sorted_values: jax.Array, queries: jax.Array, side: str = "left") -> jax.Array:
+    """`jnp.searchsorted` with its binary search unrolled on accelerators.
+
+    The default method is a `lax` loop of log2(N) trips, and on a GPU every trip ends
+    with the loop condition copied to the host: in an H100 profile of the simulator
+    (session 26) the neighbour-list build's two searches were about 1,300 of the 2,850
+    host syncs of a 20-frame rollout. "scan_unrolled" is the same search (the same
+    indices) as straight-line code; the CPU keeps the loop (no wait there, and shorter
+    compilation)."""
+    method = "scan_unrolled" if sequential_unroll() > 1 else "scan"
+    return jnp.searchsorted(sorted_values, queries, side=side, method=method)
+
+
 def sequential_unroll() -> int:
     """`unroll` for the long sequential `fori_loop`s (farthest point sampling, greedy
     grouping): 1 on the CPU, 16 on accelerators. On a GPU each loop iteration ends with a

@@ -473,10 +473,13 @@ def test_normalize_cloud():
 
 def test_accelerators_unrolled_loops_give_the_same_results(monkeypatch):
     """FPS and the greedy grouping unroll their loops on accelerators
-    (`geometry.sequential_unroll`); on the CPU forced to the accelerators' unroll, they
-    return what the plain loops return (fresh functions, so nothing comes from a cache)."""
-    from mfjax import geometry
+    (`geometry.sequential_unroll`), and the binary searches of the ball query and the
+    simulator's neighbour build run unrolled (`geometry.searchsorted`); on the CPU forced
+    to the accelerators' paths, they return what the plain loops return (fresh
+    functions, so nothing comes from a cache)."""
+    from mfjax import geometry, sim
     from mfjax.models import pointnet2 as pn2
+    from mfjax.sim import collision
     rng = np.random.default_rng(11)
     cloud = rng.uniform(-1, 1, (300, 3)).astype(np.float32)
     m = 120
@@ -490,8 +493,17 @@ def test_accelerators_unrolled_loops_give_the_same_results(monkeypatch):
         fps = jax.jit(lambda p: pn2.farthest_point_sample(p, 64, jax.random.key(1)))
         group = jax.jit(lambda p, d, v: ct.greedy_group(p, d, v, 0.8, 1.0))
         group_sid = jax.jit(lambda p, d, v, s: ct.greedy_group(p, d, v, 0.8, 1.0, s))
+        ball = jax.jit(lambda p: pn2.ball_query(p, p[:40], 0.4, 16))
+        build = jax.jit(lambda x, vm, ex: collision.build_neighbours_slot_major(
+            x, vm, ex, 0.03, model.cell_capacity, model.neighbour_capacity)[:2])
+        lists = build(cloth.T, model.vertex_mask, model.exclude_nbr.T)
         return [np.asarray(a) for a in (fps(cloud), *group(pos, dirs, valid),
-                                       *group_sid(pos, dirs, valid, sid))]
+                                       *group_sid(pos, dirs, valid, sid), ball(cloud),
+                                       *lists)]
+
+    v, f, _ = sim.two_layer_cloth(8, 8, 0.02)
+    model = sim.build_model(v, f, sim.SimParams())
+    cloth = (v + rng.normal(scale=0.004, size=v.shape)).astype(np.float32)
 
     assert geometry.sequential_unroll() == 1  # the CPU's
     plain = run()
@@ -500,3 +512,4 @@ def test_accelerators_unrolled_loops_give_the_same_results(monkeypatch):
     for a, b in zip(plain, unrolled):
         np.testing.assert_array_equal(a, b)
     assert len(set(plain[0].tolist())) == 64 and plain[2].max() >= 2
+    assert plain[-1].sum() > 0  # the build found pairs

@@ -132,7 +132,7 @@ def ball_query(
     # j + 1 (a binary search, O(S k log N); n when there are fewer than j + 1).
     count = jnp.cumsum(inside, axis=1, dtype=jnp.int32)
     targets = jnp.arange(1, k_eff + 1, dtype=jnp.int32)
-    idx = jax.vmap(lambda c: jnp.searchsorted(c, targets, side="left"))(count)
+    idx = jax.vmap(lambda c: geometry.searchsorted(c, targets, side="left"))(count)
     idx = idx.astype(jnp.int32)  # [S, k_eff], ascending; n marks an empty slot.
     nearest = jnp.argmin(jnp.where(valid[None, :], d2, _BIG), axis=-1).astype(jnp.int32)
     first = jnp.where(idx[:, 0] < n, idx[:, 0], nearest)

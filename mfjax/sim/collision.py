@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.custom_batching import custom_vmap
 
+from mfjax.geometry import searchsorted
 from mfjax.sim.stretch import safe_norm, take_columns
 
 _COORD_BITS = 10
@@ -220,8 +221,8 @@ def _build_lists_impl(x, vertex_mask, exclude_nbr, cutoff, cell_capacity, neighb
       [jnp.zeros((9, 1), jnp.int32), jnp.asarray(_ROWS)], axis=1)[:, None]  # [9, V, 3]
   lo = _cell_key(rows - jnp.array([1, 0, 0], jnp.int32), jnp)
   hi = _cell_key(rows + jnp.array([1, 0, 0], jnp.int32), jnp)
-  start = jnp.searchsorted(skey, lo.reshape(-1), side="left").reshape(9, v).astype(jnp.int32)
-  stop = jnp.searchsorted(skey, hi.reshape(-1), side="right").reshape(9, v).astype(jnp.int32)
+  start = searchsorted(skey, lo.reshape(-1), side="left").reshape(9, v).astype(jnp.int32)
+  stop = searchsorted(skey, hi.reshape(-1), side="right").reshape(9, v).astype(jnp.int32)
   count = jnp.where(vertex_mask[None], stop - start, 0)
   max_cell = jnp.max(count)
   slot = start[:, None, :] + jnp.arange(m, dtype=jnp.int32)[None, :, None]  # [9, M, V]
@@ -303,7 +304,9 @@ def _corrections_first_slots(x, x0, w, nbr, nbr_mask, distance, friction, n_used
                                     friction)
     return run
 
-  index = jnp.searchsorted(jnp.asarray(buckets, jnp.int32), n_used, side="left")
+  # The first bucket >= n_used, counted rather than searched (a search is a loop, and a
+  # loop trip costs an accelerator a host sync).
+  index = jnp.sum(jnp.asarray(buckets, jnp.int32) < n_used)
   return jax.lax.switch(index, [first(b) for b in buckets], (x, x0, w, nbr, nbr_mask))
 
 

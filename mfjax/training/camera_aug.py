@@ -20,6 +20,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from mfjax import geometry
 from mfjax.perception.camera import Camera, d435
 from mfjax.perception.points import depth_noise_points, visible_points
 
@@ -32,7 +33,7 @@ def fill_from_visible(key: jax.Array, visible: jax.Array) -> jax.Array:
     num_visible = jnp.maximum(jnp.sum(visible.astype(jnp.int32)), 1)
     rank = jnp.minimum((jax.random.uniform(key, (n,)) * num_visible).astype(jnp.int32),
                        num_visible - 1)
-    donors = jnp.searchsorted(jnp.cumsum(visible, dtype=jnp.int32), rank + 1, side="left")
+    donors = geometry.searchsorted(jnp.cumsum(visible, dtype=jnp.int32), rank + 1, side="left")
     return jnp.where(visible, jnp.arange(n), donors).astype(jnp.int32)
 
 
