@@ -180,8 +180,14 @@ def test_nms_min_neighbors_rejects_isolated_spike(jit_nms):
     assert int(idx[0]) == 5 and bool(ok[0])
 
 
+@pytest.mark.parametrize("parallel", [False, True], ids=["loop", "sweeps"])
 @pytest.mark.parametrize("seed", range(4))
-def test_greedy_group_matches_numpy(seed):
+def test_greedy_group_matches_numpy(seed, parallel, monkeypatch):
+    """Both ways of solving the greedy recursion: the CPU's sequential loop and the
+    accelerators' parallel sweeps to a fixed point (forced here)."""
+    from mfjax import geometry
+    if parallel:
+        monkeypatch.setattr(geometry, "sequential_unroll", lambda: 16)
     rng = np.random.default_rng(100 + seed)
     m = 120
     # Clustered entries so that groups have several members.
@@ -212,6 +218,34 @@ def test_greedy_group_matches_numpy(seed):
     # The constraint bites on these inputs (some pair would share a group without it).
     free, _ = np_group(pos, dirs, valid, 0.5, 1.0)
     assert (free[0::2][pair] == free[1::2][pair]).any()
+
+
+def test_greedy_group_sweeps_reach_the_loop_on_a_chain(monkeypatch):
+    """The worst case for the sweeps: entries on a line, each compatible only with its
+    neighbours, so entry i's role depends on all before it (seeds alternate) and the
+    fixed point needs about m sweeps; the cap must still give the loop's answer, with
+    and without one vote per sample."""
+    from mfjax import geometry
+    m = 64
+    pos = np.zeros((m, 3), np.float32)
+    pos[:, 0] = 0.4 * np.arange(m)
+    dirs = np.tile(np.array([0.0, 0.0, 1.0], np.float32), (m, 1))
+    valid = np.ones(m, bool)
+    sid = (np.arange(m) // 3).astype(np.int32)
+
+    def run():
+        f = jax.jit(lambda p, d, v, s: (ct.greedy_group(p, d, v, 0.5, 1.0),
+                                        ct.greedy_group(p, d, v, 0.5, 1.0, s)))
+        return [np.asarray(a) for pair in f(pos, dirs, valid, sid) for a in pair]
+
+    loop = run()
+    monkeypatch.setattr(geometry, "sequential_unroll", lambda: 16)
+    sweeps = run()
+    for a, b in zip(loop, sweeps):
+        np.testing.assert_array_equal(a, b)
+    want_label, _ = np_group(pos, dirs, valid, 0.5, 1.0)
+    np.testing.assert_array_equal(loop[0], want_label)
+    assert (loop[0][0::2] == np.arange(0, m, 2)).all()  # alternate seeds: a deep chain
 
 
 def test_one_vote_keeps_two_close_contacts(jit_select):

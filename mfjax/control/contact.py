@@ -231,6 +231,36 @@ def _neighbour_counts(p: jax.Array, radius: float, loop: bool) -> tuple[jax.Arra
     return count, jnp.sum(near & jnp.tril(jnp.ones((k, k), bool), -1), axis=1).astype(jnp.float32)
 
 
+def _parallel_greedy() -> bool:
+    """Whether `greedy_group` solves its recursion by parallel sweeps (accelerators) or
+    by the sequential loop (the CPU, where a loop trip costs nothing extra)."""
+    return geometry.sequential_unroll() > 1
+
+
+def _fixed_point(update, init: jax.Array, m: int) -> jax.Array:
+    """The solution of a triangular recursion x_i = F_i(x_0..x_{i-1}) over m entries, by
+    sweeps x <- update(x) that evaluate every F_i at once, until nothing changes.
+
+    Exact, not approximate: after t sweeps the first t entries are final whatever the
+    start, so m + 1 sweeps always suffice (the cap), and a sweep that changes nothing
+    has met every equation, whose only solution is the sequential one. The sweeps needed
+    are the depth of the dependency chain plus one, a handful for the ensemble's
+    clustered candidates, where the sequential loop runs m trips of several small kernels
+    each (an H100 trace of the 160-sample ensemble, session 26: NMS and the groupings
+    took about 4 of its 7 ms). `update` maps an [m] array to one of the same shape."""
+    def cond(carry):
+        _, changed, sweeps = carry
+        return changed & (sweeps <= m)
+
+    def body(carry):
+        x, _, sweeps = carry
+        new = update(x)
+        return new, jnp.any(new != x), sweeps + 1
+
+    x, _, _ = jax.lax.while_loop(cond, body, (init, jnp.array(True), jnp.int32(0)))
+    return x
+
+
 def greedy_group(positions: jax.Array, directions: jax.Array, valid: jax.Array,
                  position_threshold: float, direction_threshold: float,
                  sample_id: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
@@ -263,28 +293,52 @@ def greedy_group(positions: jax.Array, directions: jax.Array, valid: jax.Array,
               & (geometry.pairwise_sq_dists(directions, directions) <= direction_threshold ** 2)
               & valid[:, None] & valid[None, :])
     order = jnp.arange(m)
+    earlier = order[None, :] < order[:, None]                  # [i, j]: j < i
     if sample_id is None:
-        def body(i, is_seed):
-            joins = jnp.any(compat[i] & is_seed & (order < i))
-            return is_seed.at[i].set(valid[i] & ~joins)
+        def seeds(is_seed):
+            """Entry i seeds a group unless an earlier seed is compatible with it."""
+            return valid & ~jnp.any(compat & is_seed[None, :] & earlier, axis=1)
 
-        is_seed = jax.lax.fori_loop(0, m, body, jnp.zeros((m,), bool),
-                                    unroll=geometry.sequential_unroll())
+        if _parallel_greedy():
+            is_seed = _fixed_point(seeds, valid, m)
+        else:
+            def body(i, is_seed):
+                joins = jnp.any(compat[i] & is_seed & (order < i))
+                return is_seed.at[i].set(valid[i] & ~joins)
+
+            is_seed = jax.lax.fori_loop(0, m, body, jnp.zeros((m,), bool),
+                                        unroll=geometry.sequential_unroll())
         # The first compatible seed; for a seed that is itself (no earlier one is
         # compatible).
         cand = compat & is_seed[None, :] & (order[None, :] <= order[:, None])
         label = jnp.where(valid & jnp.any(cand, axis=1), jnp.argmax(cand, axis=1), m)
     else:
-        def body(i, label):
-            # Groups already holding an earlier entry of this sample are closed to i.
-            same = (sample_id == sample_id[i]) & (order < i)
-            closed = jnp.zeros((m + 1,), bool).at[jnp.where(same, label, m)].set(True)[:m]
-            cand = compat[i] & (label == order) & (order < i) & ~closed
-            li = jnp.where(jnp.any(cand), jnp.argmin(jnp.where(cand, d2[i], jnp.inf)), i)
-            return label.at[i].set(jnp.where(valid[i], li, m))
+        same_earlier = (sample_id[:, None] == sample_id[None, :]) & earlier
 
-        label = jax.lax.fori_loop(0, m, body, jnp.full((m,), m, jnp.int32),
-                                  unroll=geometry.sequential_unroll())
+        def labels(label):
+            """Every entry's group given the others' (the loop body below, for all i)."""
+            # closed[i, g]: group g holds an earlier entry of i's sample (a product of
+            # 0/1 matrices: exact counts at any matmul precision).
+            member = (label[:, None] == order[None, :]).astype(jnp.float32)   # [e, g]
+            closed = (same_earlier.astype(jnp.float32) @ member) > 0.5
+            cand = compat & (label == order)[None, :] & earlier & ~closed
+            li = jnp.where(jnp.any(cand, axis=1),
+                           jnp.argmin(jnp.where(cand, d2, jnp.inf), axis=1), order)
+            return jnp.where(valid, li, m)
+
+        if _parallel_greedy():
+            label = _fixed_point(labels, jnp.full((m,), m, jnp.int32), m)
+        else:
+            def body(i, label):
+                # Groups already holding an earlier entry of this sample are closed to i.
+                same = (sample_id == sample_id[i]) & (order < i)
+                closed = jnp.zeros((m + 1,), bool).at[jnp.where(same, label, m)].set(True)[:m]
+                cand = compat[i] & (label == order) & (order < i) & ~closed
+                li = jnp.where(jnp.any(cand), jnp.argmin(jnp.where(cand, d2[i], jnp.inf)), i)
+                return label.at[i].set(jnp.where(valid[i], li, m))
+
+            label = jax.lax.fori_loop(0, m, body, jnp.full((m,), m, jnp.int32),
+                                      unroll=geometry.sequential_unroll())
     label = label.astype(jnp.int32)
     size = jax.ops.segment_sum(valid.astype(jnp.int32), label, num_segments=m + 1)[:m]
     return label, size
