@@ -79,7 +79,7 @@ def test_regrasps_grasp_again_only_while_the_plan_still_moves(planner, garments,
     left it (the batched while_loop freezes it). One compilation for the three (the
     threshold is an input)."""
     per = LOOP.frames_per_stage
-    cfg = LOOP.replace(regrasps=1)
+    cfg = LOOP.replace(regrasps=1, regrasp_length=0.0)  # the metres threshold alone
     assert cfg.frames_per_stage == 2 * per
     radius = []
     for b, g in enumerate(garments):

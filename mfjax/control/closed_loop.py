@@ -139,11 +139,15 @@ class LoopConfig:
       between the misses' 1.0 m and the successes' 0.6 m above).
     regrasp_length: with `regrasps`, the threshold is also at most this fraction of the
       garment's length (the y extent of its first observation, waist or collar to hem);
-      0 (the default) turns it off. Shorts are 0.36-0.50 m long, so their plans never
-      pass 0.8 m. Session 25 (test draw, 32 held-out pants, resolution 2000, CPU): after
-      the bottom-up fold the check plan moved 0.38-0.55 m (1.0-1.52 lengths) in the three
-      shorts that missed on area with one leg left behind, at most 0.30 m (0.66 lengths)
-      in the successes, 0.03 m in every pair of trousers.
+      0.8 by default (session 26), 0 turns it off. Shorts are 0.36-0.50 m long, so
+      their plans never pass 0.8 m. Session 26 (CPU, resolution 600, 32 garments a cell,
+      the same keys with and without): validation zero-shot pants 0.84 -> 0.97 (four
+      misses folded by a second round, none lost), held-out short- and long-sleeve
+      unchanged garment for garment (1.00 and 0.97; no top ran another round). Session
+      25 (test draw, 32 held-out pants, resolution 2000, CPU): after the bottom-up fold
+      the check plan moved 0.38-0.55 m (1.0-1.52 lengths) in the three shorts that
+      missed on area with one leg left behind, at most 0.30 m (0.66 lengths) in the
+      successes, 0.03 m in every pair of trousers.
     contact_direction: each grasp's first segment ends along the contact model's
       direction (at the plan's length; on, the default) or follows the plan's path of the
       grasped point (off). Session 25 (resolution 2000, the test draw's 11 shorts): the
@@ -176,7 +180,7 @@ class LoopConfig:
     replan_tolerance: float | tuple[float, ...] = struct.field(pytree_node=False, default=0.0)
     regrasps: int = struct.field(pytree_node=False, default=1)
     regrasp_motion: float = struct.field(pytree_node=False, default=0.8)
-    regrasp_length: float = struct.field(pytree_node=False, default=0.0)
+    regrasp_length: float = struct.field(pytree_node=False, default=0.8)
     contact_direction: bool = struct.field(pytree_node=False, default=True)
 
     def validate(self) -> "LoopConfig":
