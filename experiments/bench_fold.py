@@ -64,26 +64,6 @@ def loop_overrides(pairs) -> dict:
     return out
 
 
-def profile_call(call, trace_dir: str, summarise) -> dict:
-    """One `call()` under `jax.profiler.trace`: its wall seconds beside the device time
-    and top kernels of its trace (so host-bound time shows as wall >> device)."""
-    import glob
-    import gzip
-    import jax
-    t0 = time.perf_counter()
-    with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
-        call()
-    wall = time.perf_counter() - t0
-    files = sorted(glob.glob(f"{trace_dir}/**/perfetto_trace.json.gz", recursive=True))
-    if not files:
-        raise RuntimeError(f"no perfetto trace written under {trace_dir}")
-    with gzip.open(files[-1]) as f:
-        trace = json.load(f)
-    summary = summarise(trace["traceEvents"] if isinstance(trace, dict) else trace, top=25)
-    summary["wall_s"] = round(wall, 2)
-    return summary
-
-
 def main(argv=None) -> int:
     args = parse_args(argv)
     import jax
@@ -135,7 +115,7 @@ def main(argv=None) -> int:
                 "first_call_s": round(first, 2), "seconds": round(sec, 3),
                 "seconds_per_garment": round(sec / b, 3),
                 "garments_per_min": round(60.0 * b / sec, 1), "regrasps": config.regrasps,
-                "loop_overrides": {k: v for k, v in over.items()},
+                "loop_overrides": dict(over),
                 "stretch_solver": (sim_params.stretch_solver if sim_params else "default")}
         if args.oracle:
             t0 = time.perf_counter()
@@ -145,11 +125,14 @@ def main(argv=None) -> int:
             episode.run_oracle(garments, task_ids)
             line["oracle_seconds"] = round(time.perf_counter() - t0, 3)
         if args.profile:
-            from experiments.bench_sim import kernel_summary
-            line["profile"] = profile_call(
+            from experiments.bench_sim import profile_run
+            t0 = time.perf_counter()
+            line["profile"] = profile_run(
                 lambda: episode.run_closed_loop(planner, garments, stages, seed=args.seed,
                                                 config=config, sim_params=sim_params),
-                f"{args.profile}/b{b}", kernel_summary)
+                (), f"{args.profile}/b{b}", top=25)
+            # Wall seconds beside the device time: host-bound time shows as wall >> device.
+            line["profile"]["wall_s"] = round(time.perf_counter() - t0, 2)
         print(json.dumps(line), flush=True)
     return 0
 

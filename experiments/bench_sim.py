@@ -111,9 +111,9 @@ def kernel_summary(trace_events: list, top: int = 40) -> dict:
           "kernels": [[n, round(t / 1e3, 3), count[n]] for n, t in total.most_common(top)]}
 
 
-def profile_run(run, args, trace_dir: str) -> dict:
+def profile_run(run, args, trace_dir: str, top: int = 40) -> dict:
   """Runs the compiled `run(*args)` once under `jax.profiler.trace` into `trace_dir`
-  and summarises its perfetto trace (`kernel_summary`)."""
+  and summarises its perfetto trace (`kernel_summary`, its `top` kernels)."""
   with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
     jax.block_until_ready(run(*args))
   files = sorted(glob.glob(f"{trace_dir}/**/perfetto_trace.json.gz", recursive=True))
@@ -121,7 +121,7 @@ def profile_run(run, args, trace_dir: str) -> dict:
     raise RuntimeError(f"no perfetto trace written under {trace_dir}")
   with gzip.open(files[-1]) as f:
     trace = json.load(f)
-  return kernel_summary(trace["traceEvents"] if isinstance(trace, dict) else trace)
+  return kernel_summary(trace["traceEvents"] if isinstance(trace, dict) else trace, top=top)
 
 
 def bench_mujoco(num_vertices: int, selfcollide: bool, seconds: float):

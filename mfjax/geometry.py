@@ -192,8 +192,9 @@ def searchsorted(sorted_values: jax.Array, queries: jax.Array, side: str = "left
 
 
 def sequential_unroll() -> int:
-    """`unroll` for the long sequential `fori_loop`s (farthest point sampling, greedy
-    grouping): 1 on the CPU, 16 on accelerators. On a GPU each loop iteration ends with a
+    """`unroll` for the long sequential `fori_loop`s (farthest point sampling): 1 on the
+    CPU, 16 on accelerators; above 1 it also picks the accelerators' unrolled searches
+    (`searchsorted`) and the greedy grouping's parallel sweeps. On a GPU each loop iteration ends with a
     device-to-host copy of the loop condition: an H100 profile of the 160-sample contact
     ensemble (session 25) showed 775 such copies per call, about 6600 kernel launches for
     8.6 ms of device time; unrolled 16 times, a loop of n steps syncs about n / 16 times.

@@ -506,8 +506,8 @@ def test_normalize_cloud():
 
 
 def test_accelerators_unrolled_loops_give_the_same_results(monkeypatch):
-    """FPS and the greedy grouping unroll their loops on accelerators
-    (`geometry.sequential_unroll`), and the binary searches of the ball query and the
+    """FPS unrolls its loop on accelerators (`geometry.sequential_unroll`), the greedy
+    grouping solves its recursion by parallel sweeps there, and the binary searches of the ball query and the
     simulator's neighbour build run unrolled (`geometry.searchsorted`); on the CPU forced
     to the accelerators' paths, they return what the plain loops return (fresh
     functions, so nothing comes from a cache)."""

@@ -306,8 +306,7 @@ def greedy_group(positions: jax.Array, directions: jax.Array, valid: jax.Array,
                 joins = jnp.any(compat[i] & is_seed & (order < i))
                 return is_seed.at[i].set(valid[i] & ~joins)
 
-            is_seed = jax.lax.fori_loop(0, m, body, jnp.zeros((m,), bool),
-                                        unroll=geometry.sequential_unroll())
+            is_seed = jax.lax.fori_loop(0, m, body, jnp.zeros((m,), bool))
         # The first compatible seed; for a seed that is itself (no earlier one is
         # compatible).
         cand = compat & is_seed[None, :] & (order[None, :] <= order[:, None])
@@ -337,8 +336,7 @@ def greedy_group(positions: jax.Array, directions: jax.Array, valid: jax.Array,
                 li = jnp.where(jnp.any(cand), jnp.argmin(jnp.where(cand, d2[i], jnp.inf)), i)
                 return label.at[i].set(jnp.where(valid[i], li, m))
 
-            label = jax.lax.fori_loop(0, m, body, jnp.full((m,), m, jnp.int32),
-                                      unroll=geometry.sequential_unroll())
+            label = jax.lax.fori_loop(0, m, body, jnp.full((m,), m, jnp.int32))
     label = label.astype(jnp.int32)
     size = jax.ops.segment_sum(valid.astype(jnp.int32), label, num_segments=m + 1)[:m]
     return label, size

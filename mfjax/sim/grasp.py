@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 
 from mfjax.sim import tether
+from mfjax.sim.stretch import take_columns
 
 
 def update_grasp(state, control, vertex_mask: jax.Array, radius):
@@ -49,7 +50,7 @@ def kinematic_positions(x: jax.Array, owner: jax.Array, offset: jax.Array,
   x: float32 [3, V] (structure of arrays); offset: float32 [3, V]; gripper_pos [G, 3].
   """
   held = owner >= 0
-  target = gripper_pos.T[:, jnp.clip(owner, 0)] + offset
+  target = take_columns(gripper_pos.T, jnp.clip(owner, 0)) + offset
   return jnp.where(held[None], target, x)
 
 

@@ -34,8 +34,7 @@ def take_columns(a: jax.Array, j: jax.Array) -> jax.Array:
   Under `vmap`, XLA puts a 2-D gather a[:, j] in its canonical form: it gathers [V, R]
   rows and transposes them back to [R, V], one transpose per gather. With batch 1024
   those transposes were the simulator's largest kernel on an H100 (15 % of its time);
-  gathering R * V scalars at j + r * V writes [R, V] directly (on the 2-core CPU the
-  six-slot pass of a 64-garment batch also ran 1.5x faster).
+  gathering R * V scalars at j + r * V writes [R, V] directly.
   """
   r, v = a.shape
   offsets = (jnp.arange(r, dtype=j.dtype) * v)[:, None]
