@@ -13,20 +13,25 @@ import numpy as np
 
 
 def bending_pairs(faces: np.ndarray) -> np.ndarray:
-  """int [P, 2] unique vertex pairs opposite a shared edge (all pairs on non-manifold edges)."""
-  faces = np.asarray(faces, np.int64)
-  opposite = {}
-  for tri in faces:
-    for k in range(3):
-      a, b, c = int(tri[k]), int(tri[(k + 1) % 3]), int(tri[(k + 2) % 3])
-      opposite.setdefault((min(a, b), max(a, b)), []).append(c)
-  pairs = set()
-  for (a, b), opp in opposite.items():
-    for i in range(len(opp)):
-      for j in range(i + 1, len(opp)):
-        c, d = opp[i], opp[j]
-        if c != d:
-          pairs.add((min(c, d), max(c, d)))
-  if not pairs:
+  """int [P, 2] unique vertex pairs opposite a shared edge (all pairs on non-manifold edges),
+  sorted (lexicographically), each as (smaller id, larger id)."""
+  faces = np.asarray(faces, np.int64).reshape(-1, 3)
+  if not len(faces):
     return np.zeros((0, 2), np.int64)
-  return np.array(sorted(pairs), np.int64)
+  # Half-edge k of each face: the edge (f[k], f[k+1]) and the corner f[k+2] opposite it.
+  a, b, c = faces.ravel(), faces[:, [1, 2, 0]].ravel(), faces[:, [2, 0, 1]].ravel()
+  key = np.minimum(a, b) * (int(faces.max()) + 1) + np.maximum(a, b)
+  order = np.argsort(key, kind="stable")
+  key, opp = key[order], c[order]
+  starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
+  sizes = np.diff(np.r_[starts, len(key)])
+  two = starts[sizes == 2]  # manifold interior edges: one pair each
+  pairs = [np.stack([opp[two], opp[two + 1]], axis=1)]
+  for s0, n in zip(starts[sizes > 2], sizes[sizes > 2]):  # non-manifold: every pair
+    i, j = np.triu_indices(int(n), 1)
+    pairs.append(np.stack([opp[s0 + i], opp[s0 + j]], axis=1))
+  pairs = np.concatenate(pairs)
+  pairs = pairs[pairs[:, 0] != pairs[:, 1]]
+  if not len(pairs):
+    return np.zeros((0, 2), np.int64)
+  return np.unique(np.sort(pairs, axis=1), axis=0)

@@ -37,22 +37,36 @@ _ROWS = np.array([(j, k) for j in (-1, 0, 1) for k in (-1, 0, 1)], np.int32)
 
 
 def exclusion_lists(adjacency: Sequence[Sequence[int]], rings: int = 2) -> list[list[int]]:
-  """For each vertex, the other vertices within `rings` edge hops (host side)."""
-  out = []
-  for i in range(len(adjacency)):
-    seen = {i}
-    frontier = [i]
-    for _ in range(rings):
-      nxt = []
-      for a in frontier:
-        for b in adjacency[a]:
-          if b not in seen:
-            seen.add(b)
-            nxt.append(b)
-      frontier = nxt
-    seen.discard(i)
-    out.append(sorted(seen))
-  return out
+  """For each vertex, the other vertices within `rings` edge hops, sorted (host side)."""
+  indptr, indices = ring_neighbours(*lists_to_csr(adjacency), rings)
+  return [indices[indptr[i]:indptr[i + 1]].tolist() for i in range(len(indptr) - 1)]
+
+
+def lists_to_csr(lists: Sequence[Sequence[int]]) -> tuple[np.ndarray, np.ndarray]:
+  """Python lists of ids -> (indptr int64 [n + 1], indices int64 [sum of lengths])."""
+  lengths = np.fromiter((len(r) for r in lists), np.int64, len(lists))
+  indptr = np.concatenate([[0], np.cumsum(lengths)])
+  indices = np.fromiter((int(x) for r in lists for x in r), np.int64, int(indptr[-1]))
+  return indptr, indices
+
+
+def ring_neighbours(indptr: np.ndarray, indices: np.ndarray,
+                    rings: int = 2) -> tuple[np.ndarray, np.ndarray]:
+  """Host side: for each vertex of an adjacency in CSR form, the other vertices within
+  `rings` hops, as CSR (indptr, indices) with each row sorted (sparse matrix powers)."""
+  from scipy import sparse
+  n = len(indptr) - 1
+  # (int32 path counts: a small integer type could wrap a count to zero)
+  adj = sparse.csr_matrix((np.ones(len(indices), np.int32), indices, indptr), shape=(n, n))
+  reach, power = adj.astype(bool), adj.astype(bool)
+  for _ in range(rings - 1):
+    power = (power @ adj).astype(bool)
+    reach = reach + power
+  reach = sparse.csr_matrix(reach)
+  reach.setdiag(False)
+  reach.eliminate_zeros()
+  reach.sort_indices()
+  return reach.indptr.astype(np.int64), reach.indices.astype(np.int64)
 
 
 def _cell_key(cell, xp):

@@ -10,6 +10,7 @@ collision capacities) so that a batch of models can be stacked and `vmap`ped.
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Sequence
 
 import jax
@@ -117,16 +118,30 @@ def _validate_mesh(vertices, faces):
   return v, faces.astype(np.int64), area
 
 
-def _pad_lists(lists, num_rows, width, fill_self):
-  """Python lists of ints -> int32 [num_rows, width] (self id or -1 padding) and mask."""
-  out = np.empty((num_rows, width), np.int32)
+def _pad_csr(indptr, indices, num_rows, width, fill_self):
+  """Rows of a CSR list (indptr [n + 1], indices) -> int32 [num_rows, width] (self id or -1
+  padding) and mask bool [num_rows, width]; rows past n are empty."""
+  n = len(indptr) - 1
+  out = (np.tile(np.arange(num_rows, dtype=np.int32)[:, None], (1, width)) if fill_self
+         else np.full((num_rows, width), -1, np.int32))
   mask = np.zeros((num_rows, width), bool)
-  for i in range(num_rows):
-    out[i] = i if fill_self else -1
-    row = lists[i] if i < len(lists) else ()
-    out[i, :len(row)] = row
-    mask[i, :len(row)] = True
+  count = np.diff(indptr)
+  rows = np.repeat(np.arange(n), count)
+  cols = np.arange(len(indices)) - np.repeat(indptr[:-1], count)
+  out[rows, cols] = indices
+  mask[rows, cols] = True
   return out, mask
+
+
+def _pair_lists(pairs, num_vertices):
+  """Symmetric incidence lists of undirected pairs [P, 2] as CSR (indptr, indices):
+  vertex a lists b and b lists a, each vertex's entries in pair order."""
+  pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
+  src = np.concatenate([pairs[:, 0], pairs[:, 1]])
+  dst = np.concatenate([pairs[:, 1], pairs[:, 0]])
+  order = np.lexsort((np.tile(np.arange(len(pairs)), 2), src))
+  count = np.bincount(src, minlength=num_vertices)
+  return np.concatenate([[0], np.cumsum(count)]), dst[order]
 
 
 def _colour_tables(edges, pos, capacity, num_colours):
@@ -148,6 +163,117 @@ def mesh_edges(faces: np.ndarray) -> np.ndarray:
   e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
   e = np.sort(e, axis=1)
   return np.unique(e, axis=0)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Topology:
+  """Host side: one mesh's unpadded constraint data (what `build_model` pads)."""
+  v: np.ndarray            # float64 [nv, 3]
+  f: np.ndarray            # int64 [F, 3]
+  inv_mass: np.ndarray     # float64 [nv]
+  edges: np.ndarray        # int64 [E, 2], i < j, sorted
+  adj: tuple               # CSR (indptr, indices) of the edge lists
+  badj: tuple              # CSR of the bending-pair lists
+  excl: tuple              # CSR of the two-ring exclusion lists (rows sorted)
+  triangle_valence: int    # most triangles at one vertex
+  occupancy: tuple         # (cell, neighbour) occupancy of the rest mesh
+
+  @property
+  def valences(self) -> dict:
+    width = lambda csr: max(1, int(np.max(np.diff(csr[0]), initial=0)))
+    return dict(edge_valence=width(self.adj), bend_valence=width(self.badj),
+                exclude_valence=width(self.excl), triangle_valence=self.triangle_valence)
+
+
+def _topology(vertices, faces, params: SimParams) -> _Topology:
+  """Validates the mesh and builds its unpadded constraint lists (vectorised NumPy)."""
+  v, f, area = _validate_mesh(vertices, faces)
+  nv = v.shape[0]
+  mass = np.zeros(nv)
+  np.add.at(mass, f.ravel(), np.repeat(area / 3.0, 3) * float(params.density))
+  inv_mass = np.where(mass > 0, 1.0 / np.maximum(mass, 1e-30), 0.0)
+  edges = mesh_edges(f)
+  if float(params.collision_distance) > 1.5 * float(np.median(
+      np.linalg.norm(v[edges[:, 0]] - v[edges[:, 1]], axis=1))):
+    raise ValueError(
+        f"build_model: collision_distance {float(params.collision_distance):.4g} m is much "
+        f"larger than the median rest edge length; pairs would collide at rest")
+  adj = _pair_lists(edges, nv)
+  badj = _pair_lists(bending.bending_pairs(f), nv)
+  excl = collision.ring_neighbours(*adj, rings=2)
+  cutoff = float(params.collision_distance) + float(params.collision_skin)
+  return _Topology(v=v, f=f, inv_mass=inv_mass, edges=edges, adj=adj, badj=badj, excl=excl,
+                   triangle_valence=int(np.bincount(f.ravel(), minlength=nv).max()),
+                   occupancy=collision.measure_occupancy(v, cutoff))
+
+
+def _assemble(topo: _Topology, params: SimParams, *, vertex_capacity=None,
+              edge_valence=None, bend_valence=None, exclude_valence=None,
+              triangle_valence=None, edge_capacity=None, face_capacity=None,
+              cell_capacity=None, neighbour_capacity=None, capacity_factor=1.25,
+              min_cell_capacity=8, min_neighbour_capacity=16) -> ClothModel:
+  """Pads a `_Topology` to the given capacities (default: its own) as a NumPy ClothModel."""
+  v, f, edges = topo.v, topo.f, topo.edges
+  nv = v.shape[0]
+  cap = nv if vertex_capacity is None else int(vertex_capacity)
+  if cap < nv:
+    raise ValueError(f"build_model: vertex_capacity {cap} < number of vertices {nv}")
+  need = topo.valences
+
+  def width(given, name):
+    if given is None:
+      return need[name]
+    if given < need[name]:
+      raise ValueError(f"build_model: {name} {given} < needed {need[name]}")
+    return int(given)
+
+  ke = width(edge_valence, "edge_valence")
+  kb = width(bend_valence, "bend_valence")
+  kx = width(exclude_valence, "exclude_valence")
+  edge_nbr, edge_mask = _pad_csr(*topo.adj, cap, ke, True)
+  bend_nbr, bend_mask = _pad_csr(*topo.badj, cap, kb, True)
+  exclude_nbr, _ = _pad_csr(*topo.excl, cap, kx, False)
+
+  pos = np.zeros((cap, 3))
+  pos[:nv] = v
+  inv_mass = np.zeros(cap)
+  inv_mass[:nv] = topo.inv_mass
+  tri_nbr, tri_len, tri_mask = tether.incident_triangles(v, f, cap, triangle_valence)
+  edge_rest = np.linalg.norm(pos[edge_nbr] - pos[:, None, :], axis=-1) * edge_mask
+  bend_rest = np.linalg.norm(pos[bend_nbr] - pos[:, None, :], axis=-1) * bend_mask
+  colour_nbr, colour_rest, colour_mask = _colour_tables(edges, pos, cap, ke + 1)
+
+  ecap = len(edges) if edge_capacity is None else int(edge_capacity)
+  fcap = len(f) if face_capacity is None else int(face_capacity)
+  if ecap < len(edges) or fcap < len(f):
+    raise ValueError(f"build_model: edge/face capacity ({ecap}, {fcap}) < mesh "
+                     f"({len(edges)}, {len(f)})")
+  edges_p = np.zeros((ecap, 2), np.int32)
+  edges_p[:len(edges)] = edges
+  faces_p = np.zeros((fcap, 3), np.int32)
+  faces_p[:len(f)] = f
+
+  vertex_mask = np.zeros(cap, bool)
+  vertex_mask[:nv] = True
+  occ_cell, occ_nbr = topo.occupancy
+  cell_cap = int(cell_capacity) if cell_capacity else max(
+      int(min_cell_capacity), int(np.ceil(occ_cell * capacity_factor)))
+  nbr_cap = int(neighbour_capacity) if neighbour_capacity else max(
+      int(min_neighbour_capacity), int(np.ceil(occ_nbr * capacity_factor)))
+
+  f32 = lambda a: np.asarray(a, np.float32)
+  return ClothModel(
+      rest_positions=f32(pos), inv_mass=f32(inv_mass), vertex_mask=vertex_mask,
+      num_vertices=np.asarray(nv, np.int32),
+      edge_nbr=edge_nbr, edge_rest=f32(edge_rest), edge_mask=edge_mask,
+      bend_nbr=bend_nbr, bend_rest=f32(bend_rest), bend_mask=bend_mask,
+      colour_nbr=colour_nbr, colour_rest=f32(colour_rest), colour_mask=colour_mask,
+      exclude_nbr=exclude_nbr,
+      edges=edges_p, edge_list_mask=np.arange(ecap) < len(edges),
+      tri_nbr=tri_nbr, tri_len=f32(tri_len), tri_mask=tri_mask,
+      faces=faces_p, face_mask=np.arange(fcap) < len(f),
+      params=jax.tree.map(lambda a: np.asarray(a, np.float32), params),
+      cell_capacity=cell_cap, neighbour_capacity=nbr_cap)
 
 
 def build_model(vertices, faces, params: SimParams | None = None, *,
@@ -176,88 +302,13 @@ def build_model(vertices, faces, params: SimParams | None = None, *,
     ValueError naming the problem for a bad mesh, bad params or too small a capacity.
   """
   params = (params or SimParams()).validate()
-  v, f, area = _validate_mesh(vertices, faces)
-  nv = v.shape[0]
-  cap = nv if vertex_capacity is None else int(vertex_capacity)
-  if cap < nv:
-    raise ValueError(f"build_model: vertex_capacity {cap} < number of vertices {nv}")
-
-  mass = np.zeros(cap)
-  np.add.at(mass, f.ravel(), np.repeat(area / 3.0, 3) * float(params.density))
-  inv_mass = np.where(mass > 0, 1.0 / np.maximum(mass, 1e-30), 0.0)
-
-  edges = mesh_edges(f)
-  adj = [[] for _ in range(nv)]
-  for a, b in edges:
-    adj[a].append(int(b))
-    adj[b].append(int(a))
-  bend_pairs = bending.bending_pairs(f)
-  badj = [[] for _ in range(nv)]
-  for a, b in bend_pairs:
-    badj[a].append(int(b))
-    badj[b].append(int(a))
-  excl = collision.exclusion_lists(adj, rings=2)
-
-  def width(lists, given, name):
-    need = max(1, max(len(r) for r in lists))
-    if given is None:
-      return need
-    if given < need:
-      raise ValueError(f"build_model: {name} {given} < needed {need}")
-    return int(given)
-
-  ke = width(adj, edge_valence, "edge_valence")
-  kb = width(badj, bend_valence, "bend_valence")
-  kx = width(excl, exclude_valence, "exclude_valence")
-  edge_nbr, edge_mask = _pad_lists(adj, cap, ke, True)
-  bend_nbr, bend_mask = _pad_lists(badj, cap, kb, True)
-  exclude_nbr, _ = _pad_lists(excl, cap, kx, False)
-
-  pos = np.zeros((cap, 3))
-  pos[:nv] = v
-  tri_nbr, tri_len, tri_mask = tether.incident_triangles(v, f, cap, triangle_valence)
-  edge_rest = np.linalg.norm(pos[edge_nbr] - pos[:, None, :], axis=-1) * edge_mask
-  bend_rest = np.linalg.norm(pos[bend_nbr] - pos[:, None, :], axis=-1) * bend_mask
-  colour_nbr, colour_rest, colour_mask = _colour_tables(edges, pos, cap, ke + 1)
-
-  ecap = len(edges) if edge_capacity is None else int(edge_capacity)
-  fcap = len(f) if face_capacity is None else int(face_capacity)
-  if ecap < len(edges) or fcap < len(f):
-    raise ValueError(f"build_model: edge/face capacity ({ecap}, {fcap}) < mesh "
-                     f"({len(edges)}, {len(f)})")
-  edges_p = np.zeros((ecap, 2), np.int32)
-  edges_p[:len(edges)] = edges
-  faces_p = np.zeros((fcap, 3), np.int32)
-  faces_p[:len(f)] = f
-
-  if float(params.collision_distance) > 1.5 * float(np.median(
-      np.linalg.norm(v[edges[:, 0]] - v[edges[:, 1]], axis=1))):
-    raise ValueError(
-        f"build_model: collision_distance {float(params.collision_distance):.4g} m is much "
-        f"larger than the median rest edge length; pairs would collide at rest")
-
-  vertex_mask = np.zeros(cap, bool)
-  vertex_mask[:nv] = True
-  cutoff = float(params.collision_distance) + float(params.collision_skin)
-  occ_cell, occ_nbr = collision.measure_occupancy(pos[:nv], cutoff)
-  cell_cap = int(cell_capacity) if cell_capacity else max(
-      int(min_cell_capacity), int(np.ceil(occ_cell * capacity_factor)))
-  nbr_cap = int(neighbour_capacity) if neighbour_capacity else max(
-      int(min_neighbour_capacity), int(np.ceil(occ_nbr * capacity_factor)))
-
-  f32 = lambda a: np.asarray(a, np.float32)
-  model = ClothModel(
-      rest_positions=f32(pos), inv_mass=f32(inv_mass), vertex_mask=vertex_mask,
-      num_vertices=np.asarray(nv, np.int32),
-      edge_nbr=edge_nbr, edge_rest=f32(edge_rest), edge_mask=edge_mask,
-      bend_nbr=bend_nbr, bend_rest=f32(bend_rest), bend_mask=bend_mask,
-      colour_nbr=colour_nbr, colour_rest=f32(colour_rest), colour_mask=colour_mask,
-      exclude_nbr=exclude_nbr,
-      edges=edges_p, edge_list_mask=np.arange(ecap) < len(edges),
-      tri_nbr=tri_nbr, tri_len=f32(tri_len), tri_mask=tri_mask,
-      faces=faces_p, face_mask=np.arange(fcap) < len(f),
-      params=jax.tree.map(lambda a: np.asarray(a, np.float32), params),
-      cell_capacity=cell_cap, neighbour_capacity=nbr_cap)
+  model = _assemble(
+      _topology(vertices, faces, params), params, vertex_capacity=vertex_capacity,
+      edge_valence=edge_valence, bend_valence=bend_valence, exclude_valence=exclude_valence,
+      triangle_valence=triangle_valence, edge_capacity=edge_capacity,
+      face_capacity=face_capacity, cell_capacity=cell_capacity,
+      neighbour_capacity=neighbour_capacity, capacity_factor=capacity_factor,
+      min_cell_capacity=min_cell_capacity, min_neighbour_capacity=min_neighbour_capacity)
   return model if as_numpy else jax.tree.map(jnp.asarray, model)
 
 
@@ -289,21 +340,17 @@ def build_batch(meshes: Sequence, params: SimParams | None = None, *,
   """
   if len(meshes) == 0:
     raise ValueError("build_batch: empty list of meshes")
-  params = params or SimParams()
-  singles = [build_model(*_mesh_of(m), params, capacity_factor=capacity_factor,
-                         min_cell_capacity=min_cell_capacity,
-                         min_neighbour_capacity=min_neighbour_capacity, as_numpy=True)
-             for m in meshes]
+  params = (params or SimParams()).validate()
+  # Each mesh's lists are built once; the capacities are the batch's largest.
+  topos = [_topology(*_mesh_of(m), params) for m in meshes]
+  floors = lambda occ, floor: max(int(floor), int(np.ceil(occ * capacity_factor)))
   caps = dict(
-      vertex_capacity=max(m.rest_positions.shape[0] for m in singles),
-      edge_valence=max(m.edge_nbr.shape[1] for m in singles),
-      bend_valence=max(m.bend_nbr.shape[1] for m in singles),
-      exclude_valence=max(m.exclude_nbr.shape[1] for m in singles),
-      triangle_valence=max(m.tri_nbr.shape[1] for m in singles),
-      edge_capacity=max(m.edges.shape[0] for m in singles),
-      face_capacity=max(m.faces.shape[0] for m in singles),
-      cell_capacity=max(m.cell_capacity for m in singles),
-      neighbour_capacity=max(m.neighbour_capacity for m in singles))
+      vertex_capacity=max(t.v.shape[0] for t in topos),
+      **{k: max(t.valences[k] for t in topos) for k in topos[0].valences},
+      edge_capacity=max(len(t.edges) for t in topos),
+      face_capacity=max(len(t.f) for t in topos),
+      cell_capacity=max(floors(t.occupancy[0], min_cell_capacity) for t in topos),
+      neighbour_capacity=max(floors(t.occupancy[1], min_neighbour_capacity) for t in topos))
   if round_to is not None:
     if int(round_to) < 1:
       raise ValueError(f"build_batch: round_to must be >= 1, got {round_to}")
@@ -312,7 +359,7 @@ def build_batch(meshes: Sequence, params: SimParams | None = None, *,
     for k in ("cell_capacity", "neighbour_capacity"):
       caps[k] = _round_up(caps[k], 8)
   caps.update({k: v for k, v in capacities.items() if v is not None})
-  padded = [build_model(*_mesh_of(m), params, as_numpy=True, **caps) for m in meshes]
+  padded = [_assemble(t, params, **caps) for t in topos]
   model = jax.tree.map(jnp.asarray, stack_models(padded, xp=np))
   return model, np.asarray(model.vertex_mask)
 

@@ -108,11 +108,17 @@ def edge_colouring(edges: np.ndarray, num_vertices: int, num_colours: int) -> np
   deg = np.bincount(edges.ravel(), minlength=num_vertices) if len(edges) else np.zeros(1, int)
   if num_colours < int(deg.max()) + 1:
     raise ValueError(f"edge_colouring: {num_colours} colours < max degree {int(deg.max())} + 1")
-  at = [dict() for _ in range(num_vertices)]       # at[v][colour] = neighbour
+  at = []                                          # at[v][colour] = neighbour (if needed)
+  used = [0] * num_vertices                        # bit c set: colour c is at v
   colour = {}
 
+  def lowest_free(bits):
+    """The smallest colour whose bit is clear, or None."""
+    c = (~bits & (bits + 1)).bit_length() - 1
+    return c if c < num_colours else None
+
   def free(v):
-    return next(c for c in range(num_colours) if c not in at[v])
+    return lowest_free(used[v])
 
   def is_free(v, c):
     return c not in at[v]
@@ -121,9 +127,13 @@ def edge_colouring(edges: np.ndarray, num_vertices: int, num_colours: int) -> np
     old = colour.pop((min(a, b), max(a, b)), None)
     if old is not None:
       del at[a][old], at[b][old]
+      used[a] &= ~(1 << old)
+      used[b] &= ~(1 << old)
     if c is not None:
       colour[(min(a, b), max(a, b))] = c
       at[a][c], at[b][c] = b, a
+      used[a] |= 1 << c
+      used[b] |= 1 << c
 
   def misra_gries(u, v):
     neighbours = [int(w) for w in adj[u]]
@@ -164,20 +174,41 @@ def edge_colouring(edges: np.ndarray, num_vertices: int, num_colours: int) -> np
       set_colour(u, fan[i], shifted[i])
     set_colour(u, fan[j], d)
 
-  adj = [[] for _ in range(num_vertices)]
-  for a, b in edges:
-    adj[a].append(b)
-    adj[b].append(a)
-  order = np.argsort(-(deg[edges[:, 0]] + deg[edges[:, 1]]), kind="stable")
-  for e in order:
-    a, b = int(edges[e, 0]), int(edges[e, 1])
-    c = next((c for c in range(num_colours) if c not in at[a] and c not in at[b]), None)
-    if c is None:
-      misra_gries(a, b)
-    else:
-      set_colour(a, b, c)
-  return np.array([colour[(min(int(a), int(b)), max(int(a), int(b)))] for a, b in edges],
-                  np.int32)
+  order = np.argsort(-(deg[edges[:, 0]] + deg[edges[:, 1]]), kind="stable").tolist()
+  pairs = edges.tolist()
+  # Greedy on bitmasks alone while every edge finds a free colour (the common case);
+  # the dictionaries Misra-Gries needs are built only when an edge does not.
+  result = [-1] * len(pairs)
+  start = len(order)
+  for n, e in enumerate(order):
+    a, b = pairs[e]
+    bits = used[a] | used[b]
+    c = (~bits & (bits + 1)).bit_length() - 1
+    if c >= num_colours:
+      start = n
+      break
+    result[e] = c
+    used[a] |= 1 << c
+    used[b] |= 1 << c
+  if start < len(order):
+    at.extend(dict() for _ in range(num_vertices))
+    adj = [[] for _ in range(num_vertices)]
+    for a, b in pairs:
+      adj[a].append(b)
+      adj[b].append(a)
+    for e in order[:start]:
+      a, b = pairs[e]
+      colour[(min(a, b), max(a, b))] = result[e]
+      at[a][result[e]], at[b][result[e]] = b, a
+    for e in order[start:]:
+      a, b = pairs[e]
+      c = lowest_free(used[a] | used[b])
+      if c is None:
+        misra_gries(a, b)
+      else:
+        set_colour(a, b, c)
+    result = [colour[(min(a, b), max(a, b))] for a, b in pairs]
+  return np.array(result, np.int32)
 
 
 def coloured_sweep(x: jax.Array, w: jax.Array, nbr: jax.Array, rest: jax.Array,

@@ -31,28 +31,30 @@ def incident_triangles(vertices: np.ndarray, faces: np.ndarray, capacity: int,
                        width: int | None = None):
   """Host side: per vertex c its triangles (c, a, b) as (a, b) and lengths |ab|, |ac|, |bc|.
 
+  Vertex c's triangles are listed in face order, (a, b) following c around the face.
   Returns (tri_nbr int32 [capacity, Kt, 2] (self padding), tri_len float32 [capacity, Kt, 3],
   tri_mask bool [capacity, Kt]).
   """
-  lists = [[] for _ in range(len(vertices))]
-  for tri in faces:
-    for k in range(3):
-      c, a, b = int(tri[k]), int(tri[(k + 1) % 3]), int(tri[(k + 2) % 3])
-      lists[c].append((a, b))
-  need = max(len(r) for r in lists)
+  f = np.asarray(faces, np.int64).reshape(-1, 3)
+  nv = len(vertices)
+  # Corner k of each face, flattened face-major (so a stable sort keeps face order).
+  c, a, b = f.ravel(), f[:, [1, 2, 0]].ravel(), f[:, [2, 0, 1]].ravel()
+  count = np.bincount(c, minlength=nv)
+  need = int(count.max())
   kt = need if width is None else int(width)
   if kt < need:
     raise ValueError(f"incident_triangles: width {kt} < needed {need}")
+  order = np.argsort(c, kind="stable")
+  c, a, b = c[order], a[order], b[order]
+  slot = np.arange(len(c)) - np.repeat(np.cumsum(count) - count, count)
   nbr = np.tile(np.arange(capacity, dtype=np.int32)[:, None, None], (1, kt, 2))
   length = np.ones((capacity, kt, 3), np.float32)
   mask = np.zeros((capacity, kt), bool)
   v = np.asarray(vertices, np.float64)
-  for c, row in enumerate(lists):
-    for s, (a, b) in enumerate(row):
-      nbr[c, s] = (a, b)
-      length[c, s] = (np.linalg.norm(v[a] - v[b]), np.linalg.norm(v[a] - v[c]),
-                      np.linalg.norm(v[b] - v[c]))
-      mask[c, s] = True
+  dist = lambda p, q: np.sqrt(np.sum((v[p] - v[q]) ** 2, axis=-1))
+  nbr[c, slot] = np.stack([a, b], axis=1)
+  length[c, slot] = np.stack([dist(a, b), dist(a, c), dist(b, c)], axis=1)
+  mask[c, slot] = True
   return nbr, length, mask
 
 
