@@ -231,7 +231,9 @@ def run_closed_loop(planner: Planner, garments: Sequence, stages: StagePlan, see
     n = planner.cvae_config.num_points
     ids = np.stack([observation_ids(g.num_vertices, n, seed + i) for i, g in enumerate(garments)])
     # Garment i's key depends on (seed, i) only, so a garment folds the same alone or in a batch.
-    keys = jnp.stack([jax.random.fold_in(jax.random.PRNGKey(seed), i) for i in range(len(garments))])
+    # (one vmapped fold_in, not one dispatch per garment; the same keys)
+    keys = jax.vmap(jax.random.fold_in, in_axes=(None, 0))(
+        jax.random.PRNGKey(seed), jnp.arange(len(garments), dtype=jnp.uint32))
     extra = {}
     lower_half = jnp.asarray(stages.lower_half, bool)
     config.validate()  # (the compiled loop's key no longer holds the tolerance's values)
