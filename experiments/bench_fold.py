@@ -38,6 +38,9 @@ def parse_args(argv=None):
                    help="a LoopConfig field, e.g. --set replan_frames=10 (repeatable)")
     p.add_argument("--stretch-solver", choices=("gauss_seidel", "jacobi"), default=None,
                    help="SimParams.stretch_solver (default: SimParams')")
+    p.add_argument("--compile-cache", metavar="DIR",
+                   help="persistent XLA compilation cache directory (reused across runs; "
+                        "the first call's time then shows what compilation a rerun skips)")
     p.add_argument("--profile", metavar="DIR",
                    help="also trace one more call with jax.profiler into DIR and add its "
                         "device time and top kernels to the line")
@@ -67,6 +70,8 @@ def loop_overrides(pairs) -> dict:
 def main(argv=None) -> int:
     args = parse_args(argv)
     import jax
+    from experiments.gen_data import use_compile_cache
+    use_compile_cache(args.compile_cache)
     from mfjax.control import episode
     from mfjax.control.closed_loop import LoopConfig
     from mfjax.garments import CATEGORIES, sample_garments

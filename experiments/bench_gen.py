@@ -76,9 +76,8 @@ def main(argv=None) -> int:
     import jax
     from jax import monitoring
 
-    if args.compile_cache:
-        jax.config.update("jax_compilation_cache_dir", args.compile_cache)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    from experiments.gen_data import use_compile_cache
+    use_compile_cache(args.compile_cache)
     compile_s = {"total": 0.0, "backend": 0.0}
 
     def listener(event, duration, **_):

@@ -113,6 +113,9 @@ def parse_args(argv=None):
                    help="only the oracle and Table V (per-stage execution vs ground truth)")
     p.add_argument("--stage-garments", type=int, default=None,
                    help="garments per category in Table V (default: all held-out; 1 in --quick)")
+    p.add_argument("--compile-cache", metavar="DIR",
+                   help="persistent XLA compilation cache directory: a rerun (or another "
+                        "table's run) of the same loops skips their compilation")
     p.add_argument("--embeddings", help=".npz of precomputed text embeddings (machines without "
                    "the MiniLM weights); Table II then needs the real encoder and is skipped "
                    "when it is missing")
@@ -270,6 +273,8 @@ def main(argv=None) -> int:
                          f"choose from {', '.join(CATS)}")
     if args.garments is not None and args.garments < 1:
         raise SystemExit(f"evaluate: --garments must be >= 1, got {args.garments}")
+    from experiments.gen_data import use_compile_cache
+    use_compile_cache(args.compile_cache)
     from mfjax import metrics, render
     from mfjax.control import episode
     from mfjax.control.closed_loop import LoopConfig

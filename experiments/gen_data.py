@@ -75,6 +75,15 @@ def parse_args(argv=None):
     return p.parse_args(argv)
 
 
+def use_compile_cache(path: str | None) -> None:
+    """Turns on JAX's persistent compilation cache in `path` (every compilation kept, so a
+    second run of the same programs, in this process or another, skips XLA)."""
+    if path:
+        import jax
+        jax.config.update("jax_compilation_cache_dir", path)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+
+
 def parse_garments(args) -> dict:
     """Garments per category from --garments, or --categories and --garments-per-category."""
     from mfjax.folding.generate import PAPER_GARMENTS
@@ -139,9 +148,7 @@ def main(argv=None) -> int:
               f"{args.num_processes}", file=sys.stderr)
         return 2
     import jax
-    if args.compile_cache:
-        jax.config.update("jax_compilation_cache_dir", args.compile_cache)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    use_compile_cache(args.compile_cache)
     if args.num_processes > 1:
         if not args.coordinator:
             print("gen_data: --num-processes > 1 needs --coordinator HOST:PORT (or 'none' for "

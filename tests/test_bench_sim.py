@@ -59,3 +59,19 @@ def test_bench_sim_refuses_mujoco_comparison_with_one_setting():
   from experiments import bench_sim
   with pytest.raises(SystemExit):
     bench_sim.main(["--vs-mujoco", "--self-collision", "on"])
+
+
+def test_compile_cache_flag_keeps_compilations_on_disk(tmp_path):
+  """`--compile-cache DIR` (gen_data, bench_gen, bench_fold, evaluate): a compiled program
+  lands in DIR. In a subprocess: the suite's own cache setting is process-wide."""
+  import subprocess
+  import sys
+  from experiments import bench_fold, evaluate
+  assert bench_fold.parse_args(["--compile-cache", "d"]).compile_cache == "d"
+  assert evaluate.parse_args(["--out", "o", "--compile-cache", "d"]).compile_cache == "d"
+  code = ("import sys; from experiments.gen_data import use_compile_cache; "
+          "use_compile_cache(sys.argv[1]); import jax, jax.numpy as jnp; "
+          "print(jax.jit(lambda x: jnp.sin(x) * 2 + 1)(jnp.arange(5.0)).sum())")
+  cache = tmp_path / "xla"
+  subprocess.run([sys.executable, "-c", code, str(cache)], check=True, capture_output=True)
+  assert any(cache.iterdir()), "no compilation was written to the cache directory"
