@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mfjax.sim.stretch import safe_norm
+from mfjax.sim.stretch import safe_norm, take_columns
 
 FAR = 1e9
 
@@ -103,7 +103,7 @@ def project_tethers(x: jax.Array, w: jax.Array, dist: jax.Array, anchor: jax.Arr
   x: float32 [3, V] (structure of arrays); dist float32 [G, V]; anchor int32 [G, V].
   """
   for g in range(dist.shape[0]):
-    d = x - x[:, anchor[g]]
+    d = x - take_columns(x, anchor[g])  # (a 2-D gather transposes under vmap)
     r = safe_norm(d, axis=0)
     over = (w > 0.0) & (dist[g] < FAR) & (r > dist[g])
     x = jnp.where(over[None], x - d * (1.0 - dist[g] / r)[None], x)
