@@ -17,6 +17,10 @@ baseline (`mfjax.control.episode.execute_stages`). On in full runs for every hel
 garment (`--stage-garments N` for fewer, `--no-stages` to skip); in --quick for one
 garment per category. `--stages-only` runs the oracle and Table V only.
 
+`--ablations 1,3` runs only those rows of Table III and `--categories` only some
+categories, so the tables can be made in parts (each a few compilations of the loop);
+`--compile-cache DIR` keeps the compilations for a rerun or another part.
+
 Writes DIR/tables.md, DIR/table1.csv, DIR/table2.csv, DIR/table3.csv, DIR/table4.csv,
 DIR/table5.csv, DIR/episodes.jsonl (one line per folded garment, with the area ratio
 after each of its stages and the plans each ran, and one per garment-stage of Table V)
@@ -76,6 +80,11 @@ def parse_args(argv=None):
     p.add_argument("--seed", type=int, default=1234)
     p.add_argument("--resolution", type=int, default=2000)
     p.add_argument("--no-ablations", action="store_true")
+    p.add_argument("--ablations", default=None, metavar="ROWS",
+                   help="Table III rows to run, by number in the table's order (1 ours, "
+                        "2 the paper's 10 frames, 3 5 frames, 4 next step, 5 w/o contact "
+                        "model, 6 w/o closed loop), comma-separated, e.g. 1,3; default all "
+                        "(--quick: 1 and 6); so the table can be run in parts")
     p.add_argument("--grasp-stack", nargs="?", const="all", default=None,
                    choices=tuple(GRASP_STACK),
                    help="where grippers pinch the whole cloth stack at each contact "
@@ -142,6 +151,28 @@ def loop_switches(args, mode: str = "full") -> dict:
     if getattr(args, "contact_direction", None) is not None:
         out["contact_direction"] = args.contact_direction == "on"
     return out
+
+
+def ablation_rows(args) -> dict:
+    """Table III's rows to run (name -> LoopConfig overrides) from --ablations /
+    --no-ablations / --quick; a bad --ablations is refused with the valid numbers."""
+    names = list(ABLATIONS)
+    if args.ablations is not None:
+        if args.no_ablations:
+            raise SystemExit("evaluate: --ablations and --no-ablations exclude each other")
+        try:
+            rows = [int(r) for r in args.ablations.split(",") if r.strip()]
+        except ValueError:
+            rows = []
+        if not rows or any(not 1 <= r <= len(names) for r in rows):
+            raise SystemExit(f"evaluate: --ablations {args.ablations!r}: expected row numbers "
+                             f"1-{len(names)}, comma-separated ({', '.join(f'{i + 1} {n}' for i, n in enumerate(names))})")
+        return {names[r - 1]: ABLATIONS[names[r - 1]] for r in sorted(set(rows))}
+    if args.no_ablations:
+        return {}
+    if args.quick:
+        return {k: ABLATIONS[k] for k in (MAIN, "Ours w/o closed loop")}
+    return dict(ABLATIONS)
 
 
 def held_out_garments(args, category: str, n: int):
@@ -300,10 +331,7 @@ def main(argv=None) -> int:
     n = args.garments or (2 if args.quick else 50)
     os.makedirs(args.out, exist_ok=True)
     planner = episode.load_planner(args.cvae, args.contact)
-    ablations = {} if args.no_ablations else dict(ABLATIONS)
-    if args.quick:
-        ablations = {k: v for k, v in ablations.items() if k in (
-            MAIN, "Ours w/o closed loop")}
+    ablations = ablation_rows(args)
     episodes = open(os.path.join(args.out, "episodes.jsonl"), "w")
     finals, titles = [], []
     t0 = time.time()

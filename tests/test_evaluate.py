@@ -161,3 +161,18 @@ def test_the_main_row_is_the_default_loop_and_stages_are_about_40_frames():
     assert [replans_for(k) for k in (5, 10, 15, 20)] == [8, 4, 3, 2]
     with pytest.raises(ValueError, match="replan_frames"):
         replans_for(0)
+
+
+def test_ablation_rows_select_table_three_in_parts():
+    rows = lambda *flag: list(evaluate.ablation_rows(evaluate.parse_args(["--out", "/tmp/unused", *flag])))
+    names = list(evaluate.ABLATIONS)
+    assert rows() == names
+    assert rows("--quick") == [evaluate.MAIN, "Ours w/o closed loop"]
+    assert rows("--no-ablations") == [] and rows("--quick", "--no-ablations") == []
+    assert rows("--ablations", "3,1,3") == [names[0], names[2]]  # table order, once each
+    assert rows("--quick", "--ablations", "4") == [names[3]]     # explicit rows win
+    for bad in ("0", "7", "x", ","):
+        with pytest.raises(SystemExit, match="row numbers 1-6"):
+            rows("--ablations", bad)
+    with pytest.raises(SystemExit, match="exclude each other"):
+        rows("--ablations", "1", "--no-ablations")
