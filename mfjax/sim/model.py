@@ -184,6 +184,14 @@ class _Topology:
     return dict(edge_valence=width(self.adj), bend_valence=width(self.badj),
                 exclude_valence=width(self.excl), triangle_valence=self.triangle_valence)
 
+  def collision_capacities(self, capacity_factor: float, min_cell_capacity: int,
+                           min_neighbour_capacity: int) -> tuple[int, int]:
+    """(cell, neighbour) capacities: the rest mesh's occupancy x `capacity_factor`, at
+    least the floors (see `build_model`)."""
+    scaled = lambda occ, floor: max(int(floor), int(np.ceil(occ * capacity_factor)))
+    return (scaled(self.occupancy[0], min_cell_capacity),
+            scaled(self.occupancy[1], min_neighbour_capacity))
+
 
 def _topology(vertices, faces, params: SimParams) -> _Topology:
   """Validates the mesh and builds its unpadded constraint lists (vectorised NumPy)."""
@@ -255,11 +263,10 @@ def _assemble(topo: _Topology, params: SimParams, *, vertex_capacity=None,
 
   vertex_mask = np.zeros(cap, bool)
   vertex_mask[:nv] = True
-  occ_cell, occ_nbr = topo.occupancy
-  cell_cap = int(cell_capacity) if cell_capacity else max(
-      int(min_cell_capacity), int(np.ceil(occ_cell * capacity_factor)))
-  nbr_cap = int(neighbour_capacity) if neighbour_capacity else max(
-      int(min_neighbour_capacity), int(np.ceil(occ_nbr * capacity_factor)))
+  own_cell, own_nbr = topo.collision_capacities(capacity_factor, min_cell_capacity,
+                                                min_neighbour_capacity)
+  cell_cap = int(cell_capacity) if cell_capacity else own_cell
+  nbr_cap = int(neighbour_capacity) if neighbour_capacity else own_nbr
 
   f32 = lambda a: np.asarray(a, np.float32)
   return ClothModel(
@@ -343,14 +350,16 @@ def build_batch(meshes: Sequence, params: SimParams | None = None, *,
   params = (params or SimParams()).validate()
   # Each mesh's lists are built once; the capacities are the batch's largest.
   topos = [_topology(*_mesh_of(m), params) for m in meshes]
-  floors = lambda occ, floor: max(int(floor), int(np.ceil(occ * capacity_factor)))
+  valences = [t.valences for t in topos]
+  collide = [t.collision_capacities(capacity_factor, min_cell_capacity,
+                                    min_neighbour_capacity) for t in topos]
   caps = dict(
       vertex_capacity=max(t.v.shape[0] for t in topos),
-      **{k: max(t.valences[k] for t in topos) for k in topos[0].valences},
+      **{k: max(val[k] for val in valences) for k in valences[0]},
       edge_capacity=max(len(t.edges) for t in topos),
       face_capacity=max(len(t.f) for t in topos),
-      cell_capacity=max(floors(t.occupancy[0], min_cell_capacity) for t in topos),
-      neighbour_capacity=max(floors(t.occupancy[1], min_neighbour_capacity) for t in topos))
+      cell_capacity=max(c for c, _ in collide),
+      neighbour_capacity=max(n for _, n in collide))
   if round_to is not None:
     if int(round_to) < 1:
       raise ValueError(f"build_batch: round_to must be >= 1, got {round_to}")

@@ -182,9 +182,8 @@ def edge_colouring(edges: np.ndarray, num_vertices: int, num_colours: int) -> np
   start = len(order)
   for n, e in enumerate(order):
     a, b = pairs[e]
-    bits = used[a] | used[b]
-    c = (~bits & (bits + 1)).bit_length() - 1
-    if c >= num_colours:
+    c = lowest_free(used[a] | used[b])
+    if c is None:
       start = n
       break
     result[e] = c
