@@ -76,7 +76,7 @@ def bench_ours(batch: int, steps: int, self_collision: bool, use_garments: bool,
   rec = dict(
       sim="mfjax-xpbd", device=jax.devices()[0].device_kind, batch=batch, vertices=v,
       substeps=params.substeps, iterations=params.iterations, self_collision=self_collision,
-      stretch_solver=params.stretch_solver,
+      stretch_solver=params.stretch_solver, stretch_kernel=params.stretch_kernel,
       compile_s=round(compile_s, 2), wall_s=round(wall, 3), steps=steps,
       sim_s_per_wall_s_per_garment=round(sim_s / wall, 4),
       vertex_substeps_per_s=float(f"{batch * v * steps * params.substeps / wall:.4g}"),
@@ -88,7 +88,8 @@ def bench_ours(batch: int, steps: int, self_collision: bool, use_garments: bool,
   if profile:
     rec["profile"] = profile_run(
         compiled, (model, s, ctrl),
-        f"{profile}/b{batch}_sc{int(self_collision)}_{params.stretch_solver}")
+        f"{profile}/b{batch}_sc{int(self_collision)}_{params.stretch_solver}_"
+        f"{params.stretch_kernel}")
   return rec
 
 
@@ -192,6 +193,8 @@ def main(argv=None):
                   help="procedural T-shirts instead of the two-layer grid cloth")
   ap.add_argument("--side", type=int, default=32, help="grid cloth side (2 side^2 - 2 side verts)")
   ap.add_argument("--stretch-solver", default="gauss_seidel", choices=["jacobi", "gauss_seidel"])
+  ap.add_argument("--stretch-kernel", default="xla", choices=["xla", "pallas"],
+                  help="Gauss-Seidel sweeps as XLA passes or one Pallas kernel (GPU)")
   ap.add_argument("--oracle", type=int, default=0,
                   help="fold N garments per category (default sequences) under each of "
                        "--solvers and print the oracle success; skips the speed runs")
@@ -210,7 +213,7 @@ def main(argv=None):
   gpu = jax.devices()[0].platform != "cpu"
   batches = args.batch or ([1024, 4096] if gpu else [16])
   steps = args.steps or (30 if args.quick else 60)
-  params = sim.SimParams(stretch_solver=args.stretch_solver)
+  params = sim.SimParams(stretch_solver=args.stretch_solver, stretch_kernel=args.stretch_kernel)
   ours = {}
   if args.vs_mujoco and args.self_collision != "both":
     ap.error("--vs-mujoco compares both settings; leave --self-collision at both")

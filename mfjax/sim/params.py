@@ -10,6 +10,7 @@ import jax.numpy as jnp
 from flax import struct
 
 STRETCH_SOLVERS = ("jacobi", "gauss_seidel")
+STRETCH_KERNELS = ("xla", "pallas")
 
 
 @struct.dataclass
@@ -40,6 +41,10 @@ class SimParams:
       tests/test_sim_garment.py) (static).
     gauss_seidel_sweeps: coloured sweeps of the stretch constraints per iteration when
       stretch_solver is "gauss_seidel" (static; bending stays one Jacobi pass).
+    stretch_kernel: how the Gauss-Seidel sweeps run (static): "xla" (one XLA pass per
+      colour, differentiable, the default) or "pallas" (all sweeps of a substep in one
+      Pallas kernel per garment on a GPU, `stretch_kernel.coloured_sweeps`: the same
+      arithmetic, no derivative; elsewhere it runs in Pallas's slow interpreter).
     gravity: float32 [3], m/s^2.
     density: kg/m^2 of one cloth layer (cotton about 0.15-0.2).
     stretch_compliance: XPBD compliance of the edge (stretch and shear) constraints, m/N.
@@ -77,6 +82,7 @@ class SimParams:
   contact_passes: int = struct.field(pytree_node=False, default=1)
   stretch_solver: str = struct.field(pytree_node=False, default="gauss_seidel")
   gauss_seidel_sweeps: int = struct.field(pytree_node=False, default=2)
+  stretch_kernel: str = struct.field(pytree_node=False, default="xla")
   gravity: jnp.ndarray = struct.field(default_factory=lambda: jnp.array([0.0, 0.0, -9.81], jnp.float32))
   density: float = 0.18
   stretch_compliance: float = 0.0
@@ -103,6 +109,9 @@ class SimParams:
     if self.stretch_solver not in STRETCH_SOLVERS:
       raise ValueError(f"SimParams.stretch_solver must be one of {STRETCH_SOLVERS}, got "
                        f"{self.stretch_solver!r}")
+    if self.stretch_kernel not in STRETCH_KERNELS:
+      raise ValueError(f"SimParams.stretch_kernel must be one of {STRETCH_KERNELS}, got "
+                       f"{self.stretch_kernel!r}")
     if int(self.gauss_seidel_sweeps) < 1:
       raise ValueError(f"SimParams.gauss_seidel_sweeps must be >= 1, got "
                        f"{self.gauss_seidel_sweeps}")

@@ -15,7 +15,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from mfjax.sim import collision, grasp, stretch, table, tether
+from mfjax.sim import collision, grasp, stretch, stretch_kernel, table, tether
 from mfjax.sim.state import (CELL_OVERFLOW, NEIGHBOUR_OVERFLOW, NONFINITE, SKIN_EXCEEDED,
                              ClothState, Control, empty_neighbours)
 
@@ -31,10 +31,15 @@ def _solve(model, lists, x, x0, w, nbr, nbr_mask, tdist, tanchor, h, self_collis
     lam_e = jnp.zeros_like(model.colour_rest)
   for _ in range(p.iterations):
     if gauss_seidel:
-      for _ in range(p.gauss_seidel_sweeps):
-        x, lam_e = stretch.coloured_sweep(x, w, model.colour_nbr, model.colour_rest,
-                                          model.colour_mask, p.stretch_compliance / h**2, lam_e,
-                                          p.compression_compliance / h**2)
+      if p.stretch_kernel == "pallas":
+        x, lam_e = stretch_kernel.coloured_sweeps(
+            x, w, model.colour_nbr, model.colour_rest, p.stretch_compliance / h**2, lam_e,
+            p.compression_compliance / h**2, sweeps=p.gauss_seidel_sweeps)
+      else:
+        for _ in range(p.gauss_seidel_sweeps):
+          x, lam_e = stretch.coloured_sweep(x, w, model.colour_nbr, model.colour_rest,
+                                            model.colour_mask, p.stretch_compliance / h**2,
+                                            lam_e, p.compression_compliance / h**2)
       dxb, cb, lam_b = stretch.distance_corrections(
           x, w, bend_nbr, bend_rest, bend_mask, p.bend_compliance / h**2, lam_b)
       x = x + om * (dxb / jnp.maximum(cb, 1.0)[None])
