@@ -55,6 +55,28 @@ def test_kernel_equals_xla_sweeps(cloth, sweeps, at, ct):
   np.testing.assert_array_equal(np.asarray(xk)[:, held], np.asarray(x)[:, held])
 
 
+def test_kernel_with_bending_equals_xla_passes(cloth):
+  _, _, model = cloth
+  rng = np.random.default_rng(3)
+  x0 = np.asarray(model.rest_positions).T
+  x = jnp.asarray((x0 + 0.004 * rng.standard_normal(x0.shape)).astype(np.float32))
+  w = model.inv_mass.at[:2].set(0.0)
+  lam = jnp.zeros(model.colour_rest.shape, jnp.float32)
+  bn, br, bm = model.bend_nbr.T, model.bend_rest.T, model.bend_mask.T
+  lam_b = jnp.asarray(1e-4 * rng.standard_normal(br.shape), jnp.float32)
+  ab, om = 30.0, 1.3
+  xr, lr = _xla_sweeps(model, x, w, lam, 0.0, 1e5, 2)
+  dxb, cb, lbr = stretch.distance_corrections(xr, w, bn, br, bm, ab, lam_b)
+  xr = xr + om * (dxb / jnp.maximum(cb, 1.0)[None])
+  xk, lk, lbk = jax.jit(lambda x: stretch_kernel.coloured_sweeps(
+      x, w, model.colour_nbr, model.colour_rest, 0.0, lam, 1e5, sweeps=2,
+      bending=stretch_kernel.Bending(bn, br, bm, ab, om, lam_b)))(x)
+  assert float(jnp.max(jnp.abs(dxb))) > 1e-5              # bending did act
+  np.testing.assert_allclose(np.asarray(xk), np.asarray(xr), atol=1e-6)
+  np.testing.assert_allclose(np.asarray(lk), np.asarray(lr), atol=1e-7)
+  np.testing.assert_allclose(np.asarray(lbk), np.asarray(lbr), atol=1e-7)
+
+
 def test_kernel_vmaps_over_garments(cloth):
   _, _, model = cloth
   rng = np.random.default_rng(7)

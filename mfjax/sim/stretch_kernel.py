@@ -1,21 +1,25 @@
-"""The Gauss-Seidel stretch sweeps of one substep as one GPU kernel (Pallas, Triton).
+"""The Gauss-Seidel stretch sweeps of one substep (and its Jacobi bending pass) as one GPU
+kernel (Pallas, Triton).
 
 `stretch.coloured_sweep` runs each colour as its own XLA pass: with two sweeps of about
 nine colours that is ~18 kernels a substep, each reading the batch's positions, partner
 tables and multipliers from memory. Here one program per garment keeps its vertices'
-positions and multipliers in registers for all sweeps and colours, exchanges positions
-through a [3, V] buffer that stays in the GPU's caches, and synchronises its threads
-between a colour's reads and writes (two barriers a colour) - the same arithmetic in the
-same order as `coloured_sweep`.
+positions and stretch multipliers in registers for all sweeps and colours, exchanges
+positions through a [3, V] buffer that stays in the GPU's caches, and synchronises its
+threads between a colour's reads and writes (two barriers a colour). The bending pass
+(`stretch.distance_corrections` over the bending stencils, averaged and relaxed as in
+`step._solve`) can follow in the same kernel. The arithmetic and its order are those of
+the XLA code it replaces.
 
-`coloured_sweeps` is the entry point (`SimParams.stretch_kernel="pallas"`). On other
-back ends it runs the same kernel body in Pallas's interpreter (slow; for tests). It has
-no derivative rule: differentiate through the XLA sweeps (`stretch_kernel="xla"`).
+`coloured_sweeps` is the entry point (`SimParams.stretch_kernel="pallas"`). On other back
+ends it runs the same kernel body in Pallas's interpreter (slow; for tests). It has no
+derivative rule: differentiate through the XLA passes (`stretch_kernel="xla"`).
 """
 
 from __future__ import annotations
 
 import functools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -23,14 +27,37 @@ import jax.numpy as jnp
 _TINY = 1e-12  # as stretch.safe_norm
 
 
-def _sweeps_kernel(x_ref, w_ref, nbr_ref, rest_ref, lam_ref, scal_ref, xo_ref, lamo_ref, *,
-                   sweeps: int, barrier):
-  """One garment: x_ref [3, V], w_ref [V], nbr_ref / rest_ref / lam_ref [C, V],
-  scal_ref [2] = (alpha_tilde, compression_tilde); writes xo_ref [3, V], lamo_ref [C, V]."""
+class Bending(NamedTuple):
+  """The bending pass's inputs (slot-major incidence lists, as `step._solve` uses them).
+
+  nbr: int32 [K, V]; rest: float32 [K, V]; mask: bool [K, V]; alpha_tilde: scalar
+  bend compliance / h^2; relaxation: scalar omega; lam: float32 [K, V] multipliers.
+  """
+  nbr: jax.Array
+  rest: jax.Array
+  mask: jax.Array
+  alpha_tilde: jax.Array
+  relaxation: jax.Array
+  lam: jax.Array
+
+
+def _norm(d):
+  return jnp.sqrt(jnp.maximum(d[0] * d[0] + d[1] * d[1] + d[2] * d[2], _TINY))
+
+
+def _kernel(*refs, sweeps: int, bending: bool, barrier):
+  """One garment. Inputs: x [3, V], w [V], nbr / rest / lam [C, V], scal [4] =
+  (alpha_tilde, compression_tilde, bend alpha_tilde, omega), and with bending
+  bend nbr / rest / active (float 0/1) / lam [K, V]. Outputs: x [3, V], lam [C, V] and
+  with bending its lam [K, V]."""
+  if bending:
+    (x_ref, w_ref, nbr_ref, rest_ref, lam_ref, scal_ref, bnbr_ref, brest_ref, bact_ref,
+     blam_ref, xo_ref, lamo_ref, blamo_ref) = refs
+  else:
+    x_ref, w_ref, nbr_ref, rest_ref, lam_ref, scal_ref, xo_ref, lamo_ref = refs
   num_colours, v = nbr_ref.shape
   lane = jax.lax.broadcasted_iota(jnp.int32, (v,), 0)
-  alpha = scal_ref[0]
-  comp = scal_ref[1]
+  alpha, comp = scal_ref[0], scal_ref[1]
   w = w_ref[:]
   xi = [x_ref[r, :] for r in range(3)]
   for r in range(3):
@@ -43,10 +70,9 @@ def _sweeps_kernel(x_ref, w_ref, nbr_ref, rest_ref, lam_ref, scal_ref, xo_ref, l
       # A colour's partner of vertex i is itself when i has no edge of that colour (the
       # model's colour_mask is exactly nbr != i).
       has_edge = j != lane
-      xj = [xo_ref[r, j] for r in range(3)]
+      d = [xo_ref[r, j] - xi[r] for r in range(3)]
       wj = w_ref[j]
-      d = [xj[r] - xi[r] for r in range(3)]
-      dist = jnp.sqrt(jnp.maximum(d[0] * d[0] + d[1] * d[1] + d[2] * d[2], _TINY))
+      dist = _norm(d)
       c = dist - rest_ref[k, :]
       soft = (c < 0.0) & (comp > 0.0)
       denom = w + wj + alpha + jnp.where(soft, comp, 0.0)
@@ -62,56 +88,92 @@ def _sweeps_kernel(x_ref, w_ref, nbr_ref, rest_ref, lam_ref, scal_ref, xo_ref, l
       barrier()  # and every write is visible before the next colour reads
   for k in range(num_colours):
     lamo_ref[k, :] = lam[k]
+  if bending:
+    # Jacobi: every stencil reads the positions the sweeps left (the buffer is not
+    # written again until the end), the corrections are summed, averaged and relaxed.
+    balpha, omega = scal_ref[2], scal_ref[3]
+    free = w > 0.0
+    dx = [jnp.zeros_like(w) for _ in range(3)]
+    count = jnp.zeros_like(w)
+    for k in range(bnbr_ref.shape[0]):
+      j = bnbr_ref[k, :]
+      d = [xo_ref[r, j] - xi[r] for r in range(3)]
+      dist = _norm(d)
+      c = dist - brest_ref[k, :]
+      denom = w + w_ref[j] + balpha
+      active = (bact_ref[k, :] > 0.0) & (denom > 0.0)
+      lk = blam_ref[k, :]
+      dlam = jnp.where(active, (c - balpha * lk) / jnp.where(active, denom, 1.0), 0.0)
+      scale = w * dlam / dist
+      dx = [dx[r] + scale * d[r] for r in range(3)]
+      count = count + (active & free).astype(jnp.float32)
+      blamo_ref[k, :] = lk + dlam
+    count = jnp.maximum(count, 1.0)
+    barrier()
+    for r in range(3):
+      xo_ref[r, :] = xi[r] + omega * (dx[r] / count)
 
 
-def _on_gpu() -> bool:
-  return jax.default_backend() == "gpu"
+def _pow2(n: int) -> int:
+  return 1 << max(int(n - 1).bit_length(), 0)
 
 
 def coloured_sweeps(x: jax.Array, w: jax.Array, nbr: jax.Array, rest: jax.Array,
                     alpha_tilde: jax.Array, lam: jax.Array, compression_tilde: jax.Array,
-                    sweeps: int, num_warps: int = 8) -> tuple[jax.Array, jax.Array]:
-  """`sweeps` Gauss-Seidel sweeps of `stretch.coloured_sweep`, fused into one kernel.
+                    sweeps: int, bending: Bending | None = None, num_warps: int = 8):
+  """`sweeps` Gauss-Seidel sweeps of `stretch.coloured_sweep` (then, given `bending`, the
+  relaxed Jacobi bending pass of `step._solve`), fused into one kernel.
 
   Args:
     x: float32 [3, V] positions; w: float32 [V] inverse masses.
     nbr: int32 [C, V] per-colour partners (itself: none); rest: float32 [C, V].
     alpha_tilde, compression_tilde: scalars as in `stretch.coloured_sweep`.
-    lam: float32 [C, V] multipliers of this substep.
-    sweeps: static, >= 1. num_warps: static, threads per garment / 32 (GPU only).
+    lam: float32 [C, V] stretch multipliers of this substep.
+    sweeps: static, >= 1.
+    bending: optional `Bending`.
+    num_warps: static, threads per garment / 32 (GPU only).
   Returns:
-    (x float32 [3, V], lam float32 [C, V]), equal to `sweeps` calls of
-    `stretch.coloured_sweep` up to float rounding. V is padded to a power of two inside
-    (Triton's blocks are powers of two); padded vertices have no edges.
+    (x float32 [3, V], lam float32 [C, V]) and, given `bending`, its new lam [K, V] as a
+    third element; equal to the XLA passes up to float rounding. V is padded to a power
+    of two inside (Triton's blocks are powers of two); padded vertices have no edges.
   """
   from jax.experimental import pallas as pl
 
   num_colours, v = nbr.shape
-  vp = 1 << max(int(v - 1).bit_length(), 0)
-  if vp != v:
-    pad = vp - v
-    x = jnp.pad(x, ((0, 0), (0, pad)))
-    w = jnp.pad(w, (0, pad))
-    fill = jnp.broadcast_to(jnp.arange(v, vp, dtype=nbr.dtype), (num_colours, pad))
-    nbr = jnp.concatenate([nbr, fill], axis=1)
-    rest = jnp.pad(rest, ((0, 0), (0, pad)))
-    lam = jnp.pad(lam, ((0, 0), (0, pad)))
-  scal = jnp.stack([jnp.asarray(alpha_tilde, jnp.float32),
-                    jnp.asarray(compression_tilde, jnp.float32)])
-  gpu = _on_gpu()
-  if gpu:
+  vp = _pow2(v)
+  pad = vp - v
+  f32 = jnp.float32
+
+  def pad_cols(a, fill=0):
+    return jnp.pad(a, [(0, 0)] * (a.ndim - 1) + [(0, pad)], constant_values=fill) if pad else a
+
+  def pad_nbr(a):
+    if not pad:
+      return a.astype(jnp.int32)
+    own = jnp.broadcast_to(jnp.arange(v, vp, dtype=jnp.int32), (a.shape[0], pad))
+    return jnp.concatenate([a.astype(jnp.int32), own], axis=1)
+
+  zero = jnp.zeros((), f32)
+  scal = jnp.stack([jnp.asarray(alpha_tilde, f32), jnp.asarray(compression_tilde, f32),
+                    zero if bending is None else jnp.asarray(bending.alpha_tilde, f32),
+                    zero if bending is None else jnp.asarray(bending.relaxation, f32)])
+  args = [pad_cols(x.astype(f32)), pad_cols(w.astype(f32)), pad_nbr(nbr),
+          pad_cols(rest.astype(f32)), pad_cols(lam.astype(f32)), scal]
+  out_shape = [jax.ShapeDtypeStruct((3, vp), f32),
+               jax.ShapeDtypeStruct((num_colours, vp), f32)]
+  if bending is not None:
+    args += [pad_nbr(bending.nbr), pad_cols(bending.rest.astype(f32)),
+             pad_cols(bending.mask.astype(f32)), pad_cols(bending.lam.astype(f32))]
+    out_shape.append(jax.ShapeDtypeStruct((bending.nbr.shape[0], vp), f32))
+  if jax.default_backend() == "gpu":
     from jax.experimental.pallas import triton as plgpu
     barrier = plgpu.debug_barrier
     params = dict(compiler_params=plgpu.CompilerParams(num_warps=num_warps, num_stages=1))
   else:
     barrier = lambda: None  # the interpreter runs each statement over all lanes at once
     params = dict(interpret=True)
-  kernel = functools.partial(_sweeps_kernel, sweeps=int(sweeps), barrier=barrier)
-  xo, lamo = pl.pallas_call(
-      kernel,
-      out_shape=(jax.ShapeDtypeStruct((3, vp), jnp.float32),
-                 jax.ShapeDtypeStruct((num_colours, vp), jnp.float32)),
-      name="gauss_seidel_sweeps", **params,
-  )(x.astype(jnp.float32), w.astype(jnp.float32), nbr.astype(jnp.int32),
-    rest.astype(jnp.float32), lam.astype(jnp.float32), scal)
-  return xo[:, :v], lamo[:, :v]
+  kernel = functools.partial(_kernel, sweeps=int(sweeps), bending=bending is not None,
+                             barrier=barrier)
+  outs = pl.pallas_call(kernel, out_shape=tuple(out_shape), name="gauss_seidel_sweeps",
+                        **params)(*args)
+  return tuple(o[:, :v] for o in outs)
