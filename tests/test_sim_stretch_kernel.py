@@ -113,3 +113,26 @@ def test_rollout_with_the_kernel_equals_xla(cloth):
 def test_params_reject_unknown_kernel():
   with pytest.raises(ValueError, match="stretch_kernel"):
     sim.SimParams(stretch_kernel="cuda").validate()
+
+
+def test_kernel_gradient_is_the_xla_passes_gradient(cloth):
+  _, _, model = cloth
+  rng = np.random.default_rng(5)
+  x0 = np.asarray(model.rest_positions).T
+  x = jnp.asarray((x0 + 0.004 * rng.standard_normal(x0.shape)).astype(np.float32))
+  lam = jnp.zeros(model.colour_rest.shape, jnp.float32)
+  bend = lambda: stretch_kernel.Bending(model.bend_nbr.T, model.bend_rest.T, model.bend_mask.T,
+                                        30.0, 1.0, jnp.zeros(model.bend_rest.T.shape))
+  target = jnp.asarray(rng.standard_normal(x0.shape).astype(np.float32))
+
+  def loss(fn):
+    def f(x, rest):
+      out = fn(x, model.inv_mass, model.colour_nbr, rest, 0.0, lam, 1e5, 2, bend())
+      return jnp.sum(out[0] * target) + jnp.sum(out[2])
+    return f
+
+  gk = jax.jit(jax.grad(loss(stretch_kernel.coloured_sweeps), argnums=(0, 1)))(x, model.colour_rest)
+  gr = jax.jit(jax.grad(loss(stretch_kernel.reference_sweeps), argnums=(0, 1)))(x, model.colour_rest)
+  for a, b in zip(gk, gr):
+    assert float(jnp.max(jnp.abs(b))) > 1e-3
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-5)

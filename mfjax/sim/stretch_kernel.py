@@ -12,8 +12,9 @@ threads between a colour's reads and writes (two barriers a colour). The bending
 the XLA code it replaces.
 
 `coloured_sweeps` is the entry point (`SimParams.stretch_kernel="pallas"`). On other back
-ends it runs the same kernel body in Pallas's interpreter (slow; for tests). It has no
-derivative rule: differentiate through the XLA passes (`stretch_kernel="xla"`).
+ends it runs the same kernel body in Pallas's interpreter (slow; for tests). Its
+derivative is that of the XLA passes (`reference_sweeps`), recomputed in the backward
+pass (`jax.custom_vjp`), so `jax.grad` through a rollout works with either kernel.
 """
 
 from __future__ import annotations
@@ -114,6 +115,23 @@ def _kernel(*refs, sweeps: int, bending: bool, barrier):
       xo_ref[r, :] = xi[r] + omega * (dx[r] / count)
 
 
+def reference_sweeps(x, w, nbr, rest, alpha_tilde, lam, compression_tilde, sweeps: int,
+                     bending: Bending | None = None):
+  """The XLA passes the kernel fuses (`stretch.coloured_sweep` x sweeps, then the bending
+  pass of `step._solve`); same arguments and results as `coloured_sweeps`."""
+  from mfjax.sim import stretch
+
+  mask = nbr != jnp.arange(nbr.shape[1], dtype=nbr.dtype)
+  for _ in range(sweeps):
+    x, lam = stretch.coloured_sweep(x, w, nbr, rest, mask, alpha_tilde, lam,
+                                    compression_tilde)
+  if bending is None:
+    return x, lam
+  dxb, cb, lam_b = stretch.distance_corrections(x, w, bending.nbr, bending.rest, bending.mask,
+                                                bending.alpha_tilde, bending.lam)
+  return x + bending.relaxation * (dxb / jnp.maximum(cb, 1.0)[None]), lam, lam_b
+
+
 def _pow2(n: int) -> int:
   return 1 << max(int(n - 1).bit_length(), 0)
 
@@ -134,9 +152,56 @@ def coloured_sweeps(x: jax.Array, w: jax.Array, nbr: jax.Array, rest: jax.Array,
     num_warps: static, threads per garment / 32 (GPU only).
   Returns:
     (x float32 [3, V], lam float32 [C, V]) and, given `bending`, its new lam [K, V] as a
-    third element; equal to the XLA passes up to float rounding. V is padded to a power
-    of two inside (Triton's blocks are powers of two); padded vertices have no edges.
+    third element; equal to `reference_sweeps` up to float rounding, with its gradient.
   """
+  f32 = jnp.float32
+  floats = (x.astype(f32), w.astype(f32), rest.astype(f32), jnp.asarray(alpha_tilde, f32),
+            lam.astype(f32), jnp.asarray(compression_tilde, f32))
+  if bending is not None:
+    floats += (bending.rest.astype(f32), jnp.asarray(bending.alpha_tilde, f32),
+               jnp.asarray(bending.relaxation, f32), bending.lam.astype(f32))
+    ints = (nbr.astype(jnp.int32), bending.nbr.astype(jnp.int32), bending.mask)
+  else:
+    ints = (nbr.astype(jnp.int32),)
+  return _differentiable(int(sweeps), int(num_warps), floats, ints)
+
+
+def _unpack(floats, ints):
+  x, w, rest, alpha, lam, comp = floats[:6]
+  bending = None
+  if len(floats) > 6:
+    brest, balpha, bom, blam = floats[6:]
+    bending = Bending(ints[1], brest, ints[2], balpha, bom, blam)
+  return x, w, ints[0], rest, alpha, lam, comp, bending
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))
+def _differentiable(sweeps, num_warps, floats, ints):
+  x, w, nbr, rest, alpha, lam, comp, bending = _unpack(floats, ints)
+  return _fused(x, w, nbr, rest, alpha, lam, comp, sweeps, bending, num_warps)
+
+
+def _differentiable_fwd(sweeps, num_warps, floats, ints):
+  return _differentiable(sweeps, num_warps, floats, ints), (floats, ints)
+
+
+def _differentiable_bwd(sweeps, num_warps, res, cotangent):
+  floats, ints = res
+
+  def ref(fl):
+    x, w, nbr, rest, alpha, lam, comp, bending = _unpack(fl, ints)
+    return reference_sweeps(x, w, nbr, rest, alpha, lam, comp, sweeps, bending)
+
+  _, vjp = jax.vjp(ref, floats)
+  (d_floats,) = vjp(tuple(cotangent))
+  return d_floats, jax.tree.map(lambda a: None, ints)
+
+
+_differentiable.defvjp(_differentiable_fwd, _differentiable_bwd)
+
+
+def _fused(x, w, nbr, rest, alpha_tilde, lam, compression_tilde, sweeps, bending, num_warps):
+  """The pallas_call behind `coloured_sweeps` (no derivative rule)."""
   from jax.experimental import pallas as pl
 
   num_colours, v = nbr.shape
