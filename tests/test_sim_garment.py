@@ -87,13 +87,16 @@ def test_sleeve_fold_ends_on_top_of_torso(tshirt, solver):
   assert speed.mean() < 0.03 and speed.max() < 1.0
 
 
-@pytest.mark.parametrize("solver", ["gauss_seidel"])
-def test_hanging_from_one_shoulder_strain(tshirt, solver):
+# "pallas": the same Gauss-Seidel solver with its sweeps and bending fused into one kernel
+# (the GPU benchmark's setting; here in Pallas's interpreter).
+@pytest.mark.parametrize("solver,kernel", [("gauss_seidel", "xla"), ("gauss_seidel", "pallas")])
+def test_hanging_from_one_shoulder_strain(tshirt, solver, kernel):
   g, _, _, _, params = tshirt
   # Single-layer physics only (the layers' collisions are tested above); more damping so
   # that 1.5 s of simulated time reaches a quasi-static hang.
   model = sim.build_model(g.vertices, g.faces,
-                          params.replace(damping=4.0, stretch_solver=solver))
+                          params.replace(damping=4.0, stretch_solver=solver,
+                                         stretch_kernel=kernel))
   run = jax.jit(lambda m, s, c: sim.rollout(m, s, c, record_every=RECORD, self_collision=False))
   x0 = g.vertices[g.keypoints["left_shoulder"]]
   t = np.arange(FRAMES) / 60.0
