@@ -257,9 +257,18 @@ def test_random_garments_random_grasps_stay_sane():
   assert np.all(bits[fast] & sim.NONFINITE)
 
 
-def test_grad_through_short_rollout_is_finite_and_nonzero():
+# The fused kernel's backward pass is the XLA passes' (custom_vjp), so its gradient equals
+# the XLA kernel's.
+@pytest.fixture(scope="module")
+def rollout_grads():
+  return {}
+
+
+@pytest.mark.parametrize("kernel", ["xla", "pallas"])
+def test_grad_through_short_rollout_is_finite_and_nonzero(kernel, rollout_grads):
   v, f = sim.grid_cloth(4, 4, 0.02, z=0.0)
-  m = sim.build_model(v, f, sim.SimParams(**FAST))
+  m = sim.build_model(v, f, sim.SimParams(**FAST, stretch_solver="gauss_seidel",
+                                          stretch_kernel=kernel))
   s0 = sim.init(m)
   t = 3
   on = jnp.zeros((t, 2), bool).at[:, 0].set(True)
@@ -275,6 +284,10 @@ def test_grad_through_short_rollout_is_finite_and_nonzero():
   assert np.all(np.isfinite(np.asarray(grad)))
   assert float(jnp.abs(grad[:, 0]).max()) > 1e-3
   np.testing.assert_array_equal(np.asarray(grad[:, 1]), 0.0)   # gripper 1 holds nothing
+  rollout_grads[kernel] = np.asarray(grad)
+  if len(rollout_grads) == 2:
+    np.testing.assert_allclose(rollout_grads["pallas"], rollout_grads["xla"], rtol=1e-4,
+                               atol=1e-6)
 
 
 def test_bad_input_errors():
