@@ -45,7 +45,12 @@ def _meshes(n_garments: int, use_garments: bool, side: int):
 def bench_ours(batch: int, steps: int, self_collision: bool, use_garments: bool, side: int,
                params: sim.SimParams, distinct: int = 16, profile: str | None = None):
   base = _meshes(min(batch, distinct), use_garments, side)
-  model, mask = sim.build_batch(base, params)
+  caps = {}
+  if params.stretch_kernel == "pallas":
+    # The kernel works on power-of-two blocks: a capacity that is one already spares the
+    # padding of every substep's inputs (padded vertices are not counted below).
+    caps["vertex_capacity"] = 1 << (max(len(v) for v, _ in base) - 1).bit_length()
+  model, mask = sim.build_batch(base, params, **caps)
   reps = -(-batch // len(base))
   model = jax.tree.map(lambda a: jnp.concatenate([a] * reps)[:batch], model)
   lift = np.array([0, 0, 0.05], np.float32)
