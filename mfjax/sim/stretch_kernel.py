@@ -25,7 +25,9 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-_TINY = 1e-12  # as stretch.safe_norm
+from mfjax.sim import stretch
+
+_TINY = stretch._TINY  # safe_norm's floor, so both paths round alike
 
 
 class Bending(NamedTuple):
@@ -119,8 +121,6 @@ def reference_sweeps(x, w, nbr, rest, alpha_tilde, lam, compression_tilde, sweep
                      bending: Bending | None = None):
   """The XLA passes the kernel fuses (`stretch.coloured_sweep` x sweeps, then the bending
   pass of `step._solve`); same arguments and results as `coloured_sweeps`."""
-  from mfjax.sim import stretch
-
   mask = nbr != jnp.arange(nbr.shape[1], dtype=nbr.dtype)
   for _ in range(sweeps):
     x, lam = stretch.coloured_sweep(x, w, nbr, rest, mask, alpha_tilde, lam,
