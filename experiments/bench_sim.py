@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mfjax import sim
+from mfjax.sim import stretch_kernel
 
 
 def _meshes(n_garments: int, use_garments: bool, side: int):
@@ -49,7 +50,7 @@ def bench_ours(batch: int, steps: int, self_collision: bool, use_garments: bool,
   if params.stretch_kernel == "pallas":
     # The kernel works on power-of-two blocks: a capacity that is one already spares the
     # padding of every substep's inputs (padded vertices are not counted below).
-    caps["vertex_capacity"] = 1 << (max(len(v) for v, _ in base) - 1).bit_length()
+    caps["vertex_capacity"] = stretch_kernel.block_size(max(len(v) for v, _ in base))
   model, mask = sim.build_batch(base, params, **caps)
   reps = -(-batch // len(base))
   model = jax.tree.map(lambda a: jnp.concatenate([a] * reps)[:batch], model)

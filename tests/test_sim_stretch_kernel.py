@@ -2,8 +2,8 @@
 
 On the CPU the kernel body runs in Pallas's interpreter: the same statements over all
 lanes at once, so these tests check the kernel's arithmetic, its padding to a power of
-two and its batching; the GPU's barriers are exercised by `gpu`-marked runs of
-`experiments.bench_sim --stretch-kernel pallas` (see the closing notes)."""
+two and its batching, not the GPU's barriers (those need a GPU run of the kernel against
+the XLA sweeps; see the issue notes)."""
 
 import jax
 import jax.numpy as jnp

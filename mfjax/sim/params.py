@@ -44,7 +44,8 @@ class SimParams:
     stretch_kernel: how the Gauss-Seidel sweeps run (static): "xla" (one XLA pass per
       colour, differentiable, the default) or "pallas" (all sweeps of a substep in one
       Pallas kernel per garment on a GPU, `stretch_kernel.coloured_sweeps`: the same
-      arithmetic, no derivative; elsewhere it runs in Pallas's slow interpreter).
+      arithmetic, and the XLA passes' gradient; elsewhere it runs in Pallas's slow
+      interpreter).
     gravity: float32 [3], m/s^2.
     density: kg/m^2 of one cloth layer (cotton about 0.15-0.2).
     stretch_compliance: XPBD compliance of the edge (stretch and shear) constraints, m/N.

@@ -31,20 +31,14 @@ def _solve(model, lists, x, x0, w, nbr, nbr_mask, tdist, tanchor, h, self_collis
     lam_e = jnp.zeros_like(model.colour_rest)
   for _ in range(p.iterations):
     if gauss_seidel:
-      if p.stretch_kernel == "pallas":
-        x, lam_e, lam_b = stretch_kernel.coloured_sweeps(
-            x, w, model.colour_nbr, model.colour_rest, p.stretch_compliance / h**2, lam_e,
-            p.compression_compliance / h**2, sweeps=p.gauss_seidel_sweeps,
-            bending=stretch_kernel.Bending(bend_nbr, bend_rest, bend_mask,
-                                           p.bend_compliance / h**2, om, lam_b))
-      else:
-        for _ in range(p.gauss_seidel_sweeps):
-          x, lam_e = stretch.coloured_sweep(x, w, model.colour_nbr, model.colour_rest,
-                                            model.colour_mask, p.stretch_compliance / h**2,
-                                            lam_e, p.compression_compliance / h**2)
-        dxb, cb, lam_b = stretch.distance_corrections(
-            x, w, bend_nbr, bend_rest, bend_mask, p.bend_compliance / h**2, lam_b)
-        x = x + om * (dxb / jnp.maximum(cb, 1.0)[None])
+      # The sweeps and the relaxed bending pass: one fused kernel, or the XLA passes.
+      passes = (stretch_kernel.coloured_sweeps if p.stretch_kernel == "pallas"
+                else stretch_kernel.reference_sweeps)
+      x, lam_e, lam_b = passes(
+          x, w, model.colour_nbr, model.colour_rest, p.stretch_compliance / h**2, lam_e,
+          p.compression_compliance / h**2, sweeps=p.gauss_seidel_sweeps,
+          bending=stretch_kernel.Bending(bend_nbr, bend_rest, bend_mask,
+                                         p.bend_compliance / h**2, om, lam_b))
     else:
       dxe, ce, lam_e = stretch.distance_corrections(
           x, w, edge_nbr, edge_rest, edge_mask, p.stretch_compliance / h**2, lam_e)

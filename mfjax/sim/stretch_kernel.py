@@ -119,8 +119,9 @@ def _kernel(*refs, sweeps: int, bending: bool, barrier):
 
 def reference_sweeps(x, w, nbr, rest, alpha_tilde, lam, compression_tilde, sweeps: int,
                      bending: Bending | None = None):
-  """The XLA passes the kernel fuses (`stretch.coloured_sweep` x sweeps, then the bending
-  pass of `step._solve`); same arguments and results as `coloured_sweeps`."""
+  """The XLA passes the kernel fuses (`stretch.coloured_sweep` x sweeps, then the relaxed
+  Jacobi bending pass); same arguments and results as `coloured_sweeps`. `step._solve`
+  runs these with `stretch_kernel="xla"`."""
   mask = nbr != jnp.arange(nbr.shape[1], dtype=nbr.dtype)
   for _ in range(sweeps):
     x, lam = stretch.coloured_sweep(x, w, nbr, rest, mask, alpha_tilde, lam,
@@ -132,8 +133,10 @@ def reference_sweeps(x, w, nbr, rest, alpha_tilde, lam, compression_tilde, sweep
   return x + bending.relaxation * (dxb / jnp.maximum(cb, 1.0)[None]), lam, lam_b
 
 
-def _pow2(n: int) -> int:
-  return 1 << max(int(n - 1).bit_length(), 0)
+def block_size(v: int) -> int:
+  """The kernel's block length for V vertices: the next power of two (Triton's blocks);
+  a vertex capacity of that size spares the kernel's padding of its inputs."""
+  return 1 << max(int(v - 1).bit_length(), 0)
 
 
 def coloured_sweeps(x: jax.Array, w: jax.Array, nbr: jax.Array, rest: jax.Array,
@@ -201,11 +204,12 @@ _differentiable.defvjp(_differentiable_fwd, _differentiable_bwd)
 
 
 def _fused(x, w, nbr, rest, alpha_tilde, lam, compression_tilde, sweeps, bending, num_warps):
-  """The pallas_call behind `coloured_sweeps` (no derivative rule)."""
+  """The pallas_call behind `coloured_sweeps` (no derivative rule; float32 and int32
+  inputs, as `coloured_sweeps` passes them)."""
   from jax.experimental import pallas as pl
 
   num_colours, v = nbr.shape
-  vp = _pow2(v)
+  vp = block_size(v)
   pad = vp - v
   f32 = jnp.float32
 
@@ -214,21 +218,20 @@ def _fused(x, w, nbr, rest, alpha_tilde, lam, compression_tilde, sweeps, bending
 
   def pad_nbr(a):
     if not pad:
-      return a.astype(jnp.int32)
+      return a
     own = jnp.broadcast_to(jnp.arange(v, vp, dtype=jnp.int32), (a.shape[0], pad))
-    return jnp.concatenate([a.astype(jnp.int32), own], axis=1)
+    return jnp.concatenate([a, own], axis=1)
 
   zero = jnp.zeros((), f32)
-  scal = jnp.stack([jnp.asarray(alpha_tilde, f32), jnp.asarray(compression_tilde, f32),
-                    zero if bending is None else jnp.asarray(bending.alpha_tilde, f32),
-                    zero if bending is None else jnp.asarray(bending.relaxation, f32)])
-  args = [pad_cols(x.astype(f32)), pad_cols(w.astype(f32)), pad_nbr(nbr),
-          pad_cols(rest.astype(f32)), pad_cols(lam.astype(f32)), scal]
+  scal = jnp.stack([alpha_tilde, compression_tilde,
+                    zero if bending is None else bending.alpha_tilde,
+                    zero if bending is None else bending.relaxation])
+  args = [pad_cols(x), pad_cols(w), pad_nbr(nbr), pad_cols(rest), pad_cols(lam), scal]
   out_shape = [jax.ShapeDtypeStruct((3, vp), f32),
                jax.ShapeDtypeStruct((num_colours, vp), f32)]
   if bending is not None:
-    args += [pad_nbr(bending.nbr), pad_cols(bending.rest.astype(f32)),
-             pad_cols(bending.mask.astype(f32)), pad_cols(bending.lam.astype(f32))]
+    args += [pad_nbr(bending.nbr), pad_cols(bending.rest), pad_cols(bending.mask.astype(f32)),
+             pad_cols(bending.lam)]
     out_shape.append(jax.ShapeDtypeStruct((bending.nbr.shape[0], vp), f32))
   if jax.default_backend() == "gpu":
     from jax.experimental.pallas import triton as plgpu
