@@ -139,9 +139,17 @@ def block_size(v: int) -> int:
   return 1 << max(int(v - 1).bit_length(), 0)
 
 
+def default_num_warps(v: int) -> int:
+  """Threads per garment / 32 for V vertices: four vertices a thread, 4 to 32 warps. On an
+  H100 at V = 1984 (block 2048, batch 1024, with bending) 16 warps ran the kernel in
+  0.50 ms, 8 in 0.92 ms and 4 in 1.07 ms (the XLA sweeps: 1.05 ms)."""
+  return int(min(32, max(4, block_size(v) // 128)))
+
+
 def coloured_sweeps(x: jax.Array, w: jax.Array, nbr: jax.Array, rest: jax.Array,
                     alpha_tilde: jax.Array, lam: jax.Array, compression_tilde: jax.Array,
-                    sweeps: int, bending: Bending | None = None, num_warps: int = 8):
+                    sweeps: int, bending: Bending | None = None,
+                    num_warps: int | None = None):
   """`sweeps` Gauss-Seidel sweeps of `stretch.coloured_sweep` (then, given `bending`, the
   relaxed Jacobi bending pass of `step._solve`), fused into one kernel.
 
@@ -152,7 +160,7 @@ def coloured_sweeps(x: jax.Array, w: jax.Array, nbr: jax.Array, rest: jax.Array,
     lam: float32 [C, V] stretch multipliers of this substep.
     sweeps: static, >= 1.
     bending: optional `Bending`.
-    num_warps: static, threads per garment / 32 (GPU only).
+    num_warps: static, threads per garment / 32 (GPU only); None: `default_num_warps`.
   Returns:
     (x float32 [3, V], lam float32 [C, V]) and, given `bending`, its new lam [K, V] as a
     third element; equal to `reference_sweeps` up to float rounding, with its gradient.
@@ -166,6 +174,8 @@ def coloured_sweeps(x: jax.Array, w: jax.Array, nbr: jax.Array, rest: jax.Array,
     ints = (nbr.astype(jnp.int32), bending.nbr.astype(jnp.int32), bending.mask)
   else:
     ints = (nbr.astype(jnp.int32),)
+  if num_warps is None:
+    num_warps = default_num_warps(nbr.shape[1])
   return _differentiable(int(sweeps), int(num_warps), floats, ints)
 
 
