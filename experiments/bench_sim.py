@@ -47,7 +47,9 @@ def bench_ours(batch: int, steps: int, self_collision: bool, use_garments: bool,
                params: sim.SimParams, distinct: int = 16, profile: str | None = None):
   base = _meshes(min(batch, distinct), use_garments, side)
   caps = {}
-  if params.stretch_kernel == "pallas":
+  kernel = ("pallas" if params.stretch_solver == "gauss_seidel"
+            and stretch_kernel.uses_kernel(params.stretch_kernel) else "xla")
+  if kernel == "pallas":
     # The kernel works on power-of-two blocks: a capacity that is one already spares the
     # padding of every substep's inputs (padded vertices are not counted below).
     caps["vertex_capacity"] = stretch_kernel.block_size(max(len(v) for v, _ in base))
@@ -82,7 +84,7 @@ def bench_ours(batch: int, steps: int, self_collision: bool, use_garments: bool,
   rec = dict(
       sim="mfjax-xpbd", device=jax.devices()[0].device_kind, batch=batch, vertices=v,
       substeps=params.substeps, iterations=params.iterations, self_collision=self_collision,
-      stretch_solver=params.stretch_solver, stretch_kernel=params.stretch_kernel,
+      stretch_solver=params.stretch_solver, stretch_kernel=kernel,
       compile_s=round(compile_s, 2), wall_s=round(wall, 3), steps=steps,
       sim_s_per_wall_s_per_garment=round(sim_s / wall, 4),
       vertex_substeps_per_s=float(f"{batch * v * steps * params.substeps / wall:.4g}"),
@@ -95,7 +97,7 @@ def bench_ours(batch: int, steps: int, self_collision: bool, use_garments: bool,
     rec["profile"] = profile_run(
         compiled, (model, s, ctrl),
         f"{profile}/b{batch}_sc{int(self_collision)}_{params.stretch_solver}_"
-        f"{params.stretch_kernel}")
+        f"{kernel}")
   return rec
 
 
@@ -199,7 +201,7 @@ def main(argv=None):
                   help="procedural T-shirts instead of the two-layer grid cloth")
   ap.add_argument("--side", type=int, default=32, help="grid cloth side (2 side^2 - 2 side verts)")
   ap.add_argument("--stretch-solver", default="gauss_seidel", choices=["jacobi", "gauss_seidel"])
-  ap.add_argument("--stretch-kernel", default="xla", choices=["xla", "pallas"],
+  ap.add_argument("--stretch-kernel", default="auto", choices=["auto", "xla", "pallas"],
                   help="Gauss-Seidel sweeps as XLA passes or one Pallas kernel (GPU)")
   ap.add_argument("--oracle", type=int, default=0,
                   help="fold N garments per category (default sequences) under each of "

@@ -136,3 +136,19 @@ def test_kernel_gradient_is_the_xla_passes_gradient(cloth):
   for a, b in zip(gk, gr):
     assert float(jnp.max(jnp.abs(b))) > 1e-3
     np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-5)
+
+
+def test_auto_kernel_follows_the_back_end(monkeypatch):
+  # "auto" (the default) fuses the sweeps on a GPU and keeps the XLA passes elsewhere.
+  assert sim.SimParams().stretch_kernel == "auto"
+  assert stretch_kernel.uses_kernel("pallas") and not stretch_kernel.uses_kernel("xla")
+  assert stretch_kernel.uses_kernel("auto") == (jax.default_backend() == "gpu")
+  monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+  assert stretch_kernel.uses_kernel("auto")
+  monkeypatch.setattr(jax, "default_backend", lambda: "cpu")
+  assert not stretch_kernel.uses_kernel("auto")
+
+
+def test_default_num_warps_is_four_vertices_a_thread():
+  assert [stretch_kernel.default_num_warps(v) for v in (100, 600, 1984, 2048, 2049, 9000)] == \
+      [4, 8, 16, 16, 32, 32]

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 from flax import struct
 
 STRETCH_SOLVERS = ("jacobi", "gauss_seidel")
-STRETCH_KERNELS = ("xla", "pallas")
+STRETCH_KERNELS = ("auto", "xla", "pallas")
 
 
 @struct.dataclass
@@ -42,10 +42,11 @@ class SimParams:
     gauss_seidel_sweeps: coloured sweeps of the stretch constraints per iteration when
       stretch_solver is "gauss_seidel" (static; bending stays one Jacobi pass).
     stretch_kernel: how the Gauss-Seidel sweeps run (static): "xla" (one XLA pass per
-      colour, differentiable, the default) or "pallas" (all sweeps of a substep in one
-      Pallas kernel per garment on a GPU, `stretch_kernel.coloured_sweeps`: the same
-      arithmetic, and the XLA passes' gradient; elsewhere it runs in Pallas's slow
-      interpreter).
+      colour), "pallas" (all sweeps of a substep and the bending pass in one Pallas kernel
+      per garment, `stretch_kernel.coloured_sweeps`: the same arithmetic, equal results on
+      an H100, and the XLA passes' gradient; off a GPU it runs in Pallas's slow
+      interpreter) or "auto" (the default: "pallas" when JAX's default back end is a GPU,
+      else "xla"; `stretch_kernel.uses_kernel`).
     gravity: float32 [3], m/s^2.
     density: kg/m^2 of one cloth layer (cotton about 0.15-0.2).
     stretch_compliance: XPBD compliance of the edge (stretch and shear) constraints, m/N.
@@ -83,7 +84,7 @@ class SimParams:
   contact_passes: int = struct.field(pytree_node=False, default=1)
   stretch_solver: str = struct.field(pytree_node=False, default="gauss_seidel")
   gauss_seidel_sweeps: int = struct.field(pytree_node=False, default=2)
-  stretch_kernel: str = struct.field(pytree_node=False, default="xla")
+  stretch_kernel: str = struct.field(pytree_node=False, default="auto")
   gravity: jnp.ndarray = struct.field(default_factory=lambda: jnp.array([0.0, 0.0, -9.81], jnp.float32))
   density: float = 0.18
   stretch_compliance: float = 0.0

@@ -32,7 +32,7 @@ def _solve(model, lists, x, x0, w, nbr, nbr_mask, tdist, tanchor, h, self_collis
   for _ in range(p.iterations):
     if gauss_seidel:
       # The sweeps and the relaxed bending pass: one fused kernel, or the XLA passes.
-      passes = (stretch_kernel.coloured_sweeps if p.stretch_kernel == "pallas"
+      passes = (stretch_kernel.coloured_sweeps if stretch_kernel.uses_kernel(p.stretch_kernel)
                 else stretch_kernel.reference_sweeps)
       x, lam_e, lam_b = passes(
           x, w, model.colour_nbr, model.colour_rest, p.stretch_compliance / h**2, lam_e,

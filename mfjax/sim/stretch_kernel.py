@@ -11,7 +11,7 @@ threads between a colour's reads and writes (two barriers a colour). The bending
 `step._solve`) can follow in the same kernel. The arithmetic and its order are those of
 the XLA code it replaces.
 
-`coloured_sweeps` is the entry point (`SimParams.stretch_kernel="pallas"`). On other back
+`coloured_sweeps` is the entry point (`SimParams.stretch_kernel` "pallas", or "auto" on a GPU). On other back
 ends it runs the same kernel body in Pallas's interpreter (slow; for tests). Its
 derivative is that of the XLA passes (`reference_sweeps`), recomputed in the backward
 pass (`jax.custom_vjp`), so `jax.grad` through a rollout works with either kernel.
@@ -131,6 +131,15 @@ def reference_sweeps(x, w, nbr, rest, alpha_tilde, lam, compression_tilde, sweep
   dxb, cb, lam_b = stretch.distance_corrections(x, w, bending.nbr, bending.rest, bending.mask,
                                                 bending.alpha_tilde, bending.lam)
   return x + bending.relaxation * (dxb / jnp.maximum(cb, 1.0)[None]), lam, lam_b
+
+
+def uses_kernel(name: str) -> bool:
+  """Whether `SimParams.stretch_kernel` `name` runs the fused kernel: "pallas" always,
+  "auto" when JAX's default back end is a GPU (on an H100 the kernel ran a substep's
+  sweeps 2.1x faster than the XLA passes, with equal results), "xla" never."""
+  if name == "auto":
+    return jax.default_backend() == "gpu"
+  return name == "pallas"
 
 
 def block_size(v: int) -> int:
