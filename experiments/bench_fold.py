@@ -38,6 +38,8 @@ def parse_args(argv=None):
                    help="a LoopConfig field, e.g. --set replan_frames=10 (repeatable)")
     p.add_argument("--stretch-solver", choices=("gauss_seidel", "jacobi"), default=None,
                    help="SimParams.stretch_solver (default: SimParams')")
+    p.add_argument("--stretch-kernel", choices=("auto", "xla", "pallas"), default=None,
+                   help="SimParams.stretch_kernel (default: SimParams', auto)")
     p.add_argument("--compile-cache", metavar="DIR",
                    help="persistent XLA compilation cache directory (reused across runs; "
                         "the first call's time then shows what compilation a rerun skips)")
@@ -96,10 +98,16 @@ def main(argv=None) -> int:
         config = LoopConfig(**over).validate()
     except (TypeError, ValueError) as e:
         raise SystemExit(f"--set / --regrasps: {e}")
+    from mfjax import sim
+    from mfjax.sim import stretch_kernel
     sim_params = None
-    if args.stretch_solver:
-        from mfjax import sim
-        sim_params = sim.SimParams(stretch_solver=args.stretch_solver)
+    if args.stretch_solver or args.stretch_kernel:
+        sim_params = sim.SimParams(
+            stretch_solver=args.stretch_solver or sim.SimParams.stretch_solver,
+            stretch_kernel=args.stretch_kernel or sim.SimParams.stretch_kernel)
+    used = sim_params or sim.SimParams()
+    kernel = ("pallas" if used.stretch_solver == "gauss_seidel"
+              and stretch_kernel.uses_kernel(used.stretch_kernel) else "xla")
     for b in args.batches:
         garments = sample_garments(args.seed, args.category, b, resolution=args.resolution)
         t0 = time.perf_counter()
@@ -121,7 +129,7 @@ def main(argv=None) -> int:
                 "seconds_per_garment": round(sec / b, 3),
                 "garments_per_min": round(60.0 * b / sec, 1), "regrasps": config.regrasps,
                 "loop_overrides": dict(over),
-                "stretch_solver": (sim_params.stretch_solver if sim_params else "default")}
+                "stretch_solver": used.stretch_solver, "stretch_kernel": kernel}
         if args.oracle:
             t0 = time.perf_counter()
             episode.run_oracle(garments, task_ids)
