@@ -5,8 +5,9 @@
 
 Two grippers take the left cuff and the left sleeve top, carry them along an arc over the
 torso (mirror image across a vertical fold line just inside the left armpit), put them
-down and release; the garment then settles. Prints a JSON line with the penetration count
-(moved vertices below the torso's front panel), error bits and timings.
+down and release; the garment then settles. Prints a JSON line with the frame count, error
+bits, capacities and timing. (tests/test_sim_garment.py runs this fold and counts, by
+brute force, the moved vertices below the torso's front panel: 0.)
 """
 
 from __future__ import annotations
