@@ -106,8 +106,7 @@ def main(argv=None) -> int:
             stretch_solver=args.stretch_solver or sim.SimParams.stretch_solver,
             stretch_kernel=args.stretch_kernel or sim.SimParams.stretch_kernel)
     used = sim_params or sim.SimParams()
-    kernel = ("pallas" if used.stretch_solver == "gauss_seidel"
-              and stretch_kernel.uses_kernel(used.stretch_kernel) else "xla")
+    kernel = stretch_kernel.resolved(used)
     for b in args.batches:
         garments = sample_garments(args.seed, args.category, b, resolution=args.resolution)
         t0 = time.perf_counter()

@@ -47,8 +47,7 @@ def bench_ours(batch: int, steps: int, self_collision: bool, use_garments: bool,
                params: sim.SimParams, distinct: int = 16, profile: str | None = None):
   base = _meshes(min(batch, distinct), use_garments, side)
   caps = {}
-  kernel = ("pallas" if params.stretch_solver == "gauss_seidel"
-            and stretch_kernel.uses_kernel(params.stretch_kernel) else "xla")
+  kernel = stretch_kernel.resolved(params)
   if kernel == "pallas":
     # The kernel works on power-of-two blocks: a capacity that is one already spares the
     # padding of every substep's inputs (padded vertices are not counted below).

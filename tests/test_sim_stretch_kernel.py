@@ -145,6 +145,8 @@ def test_auto_kernel_follows_the_back_end(monkeypatch):
   assert stretch_kernel.uses_kernel("auto") == (jax.default_backend() == "gpu")
   monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
   assert stretch_kernel.uses_kernel("auto")
+  assert stretch_kernel.resolved(sim.SimParams()) == "pallas"
+  assert stretch_kernel.resolved(sim.SimParams(stretch_solver="jacobi")) == "xla"
   monkeypatch.setattr(jax, "default_backend", lambda: "cpu")
   assert not stretch_kernel.uses_kernel("auto")
 

@@ -142,6 +142,13 @@ def uses_kernel(name: str) -> bool:
   return name == "pallas"
 
 
+def resolved(params) -> str:
+  """The stretch pass `SimParams` `params` runs: "pallas" (the fused kernel: Gauss-Seidel
+  with `uses_kernel(params.stretch_kernel)`) or "xla"."""
+  fused = params.stretch_solver == "gauss_seidel" and uses_kernel(params.stretch_kernel)
+  return "pallas" if fused else "xla"
+
+
 def block_size(v: int) -> int:
   """The kernel's block length for V vertices: the next power of two (Triton's blocks);
   a vertex capacity of that size spares the kernel's padding of its inputs."""
