@@ -44,11 +44,12 @@ def _meshes(n_garments: int, use_garments: bool, side: int):
 
 
 def bench_ours(batch: int, steps: int, self_collision: bool, use_garments: bool, side: int,
-               params: sim.SimParams, distinct: int = 16, profile: str | None = None):
+               params: sim.SimParams, distinct: int = 16, profile: str | None = None,
+               exact_capacity: bool = False):
   base = _meshes(min(batch, distinct), use_garments, side)
   caps = {}
   kernel = stretch_kernel.resolved(params)
-  if kernel == "pallas":
+  if kernel == "pallas" and not exact_capacity:
     # The kernel works on power-of-two blocks: a capacity that is one already spares the
     # padding of every substep's inputs (padded vertices are not counted below).
     caps["vertex_capacity"] = stretch_kernel.block_size(max(len(v) for v, _ in base))
@@ -91,6 +92,7 @@ def bench_ours(batch: int, steps: int, self_collision: bool, use_garments: bool,
       max_builds_per_step=params.substeps // params.collision_every,
       neighbour_slots_used=slots if self_collision else None,
       neighbour_capacity=int(model.neighbour_capacity),
+      vertex_capacity=int(model.vertex_capacity),
       error_bits=sim.describe_errors(int(bits)))
   if profile:
     rec["profile"] = profile_run(
@@ -202,6 +204,9 @@ def main(argv=None):
   ap.add_argument("--stretch-solver", default="gauss_seidel", choices=["jacobi", "gauss_seidel"])
   ap.add_argument("--stretch-kernel", default="auto", choices=["auto", "xla", "pallas"],
                   help="Gauss-Seidel sweeps as XLA passes or one Pallas kernel (GPU)")
+  ap.add_argument("--exact-capacity", action="store_true",
+                  help="vertex capacity = the largest garment's even with the kernel (which "
+                       "then pads its inputs every substep)")
   ap.add_argument("--oracle", type=int, default=0,
                   help="fold N garments per category (default sequences) under each of "
                        "--solvers and print the oracle success; skips the speed runs")
@@ -227,7 +232,8 @@ def main(argv=None):
   modes = {"both": (False, True), "on": (True,), "off": (False,)}[args.self_collision]
   for b in batches:
     for sc in modes:
-      r = bench_ours(b, steps, sc, args.garments, args.side, params, profile=args.profile)
+      r = bench_ours(b, steps, sc, args.garments, args.side, params, profile=args.profile,
+                     exact_capacity=args.exact_capacity)
       ours[(b, sc)] = r
       print(json.dumps(r), flush=True)
   if args.vs_mujoco:
