@@ -45,15 +45,14 @@ def _meshes(n_garments: int, use_garments: bool, side: int):
 
 def bench_ours(batch: int, steps: int, self_collision: bool, use_garments: bool, side: int,
                params: sim.SimParams, distinct: int = 16, profile: str | None = None,
-               exact_capacity: bool = False):
+               vertex_capacity: int | None = None):
   base = _meshes(min(batch, distinct), use_garments, side)
-  caps = {}
   kernel = stretch_kernel.resolved(params)
-  if kernel == "pallas" and not exact_capacity:
-    # The kernel works on power-of-two blocks: a capacity that is one already spares the
-    # padding of every substep's inputs (padded vertices are not counted below).
-    caps["vertex_capacity"] = stretch_kernel.block_size(max(len(v) for v, _ in base))
-  model, mask = sim.build_batch(base, params, **caps)
+  # The largest garment's vertex count by default: with the kernel, padding its inputs to
+  # a power of two every substep was cheaper than a power-of-two capacity for the whole
+  # step (1984 vertices: 1.19e9 against 1.12e9 vertex-substeps/s at a capacity of 2048,
+  # batch 1024, one run [H100]). Padded vertices are not counted below.
+  model, mask = sim.build_batch(base, params, vertex_capacity=vertex_capacity)
   reps = -(-batch // len(base))
   model = jax.tree.map(lambda a: jnp.concatenate([a] * reps)[:batch], model)
   lift = np.array([0, 0, 0.05], np.float32)
@@ -204,9 +203,8 @@ def main(argv=None):
   ap.add_argument("--stretch-solver", default="gauss_seidel", choices=["jacobi", "gauss_seidel"])
   ap.add_argument("--stretch-kernel", default="auto", choices=["auto", "xla", "pallas"],
                   help="Gauss-Seidel sweeps as XLA passes or one Pallas kernel (GPU)")
-  ap.add_argument("--exact-capacity", action="store_true",
-                  help="vertex capacity = the largest garment's even with the kernel (which "
-                       "then pads its inputs every substep)")
+  ap.add_argument("--vertex-capacity", type=int, default=None,
+                  help="pad every garment to this many vertices (default: the largest's)")
   ap.add_argument("--oracle", type=int, default=0,
                   help="fold N garments per category (default sequences) under each of "
                        "--solvers and print the oracle success; skips the speed runs")
@@ -233,7 +231,7 @@ def main(argv=None):
   for b in batches:
     for sc in modes:
       r = bench_ours(b, steps, sc, args.garments, args.side, params, profile=args.profile,
-                     exact_capacity=args.exact_capacity)
+                     vertex_capacity=args.vertex_capacity)
       ours[(b, sc)] = r
       print(json.dumps(r), flush=True)
   if args.vs_mujoco:

@@ -150,8 +150,10 @@ def resolved(params) -> str:
 
 
 def block_size(v: int) -> int:
-  """The kernel's block length for V vertices: the next power of two (Triton's blocks);
-  a vertex capacity of that size spares the kernel's padding of its inputs."""
+  """The kernel's block length for V vertices: the next power of two (Triton's blocks).
+  Inputs of another length are padded to it every substep; that measured cheaper than a
+  power-of-two vertex capacity for the whole step (bench_sim, 1984 vertices, batch 1024:
+  1.19e9 against 1.12e9 vertex-substeps/s [H100])."""
   return 1 << max(int(v - 1).bit_length(), 0)
 
 
