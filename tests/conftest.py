@@ -22,14 +22,38 @@ of running). Three settings cut it; the programs stay the same, their rounding n
   clone (CI) starts empty. The cache is keyed by the program, JAX's version and the flags.
 
 `MFJAX_TEST_FAST_COMPILE=0` turns all three off (for timing tests against a normal build).
+A jaxlib that does not know the two XLA flags (one subprocess checks) runs without them.
 """
 
 import os
+import subprocess
+import sys
+
+_FAST_FLAGS = ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false")
+
+
+def _xla_accepts(flags: str) -> bool:
+    """Whether this jaxlib starts with `flags` in XLA_FLAGS. An unknown flag ends the
+    process at the back end's start with exit status 1 and no message (seen with jaxlib
+    0.11.2 on a GPU machine), so the suite would die before running a test. One check in
+    a subprocess; xdist workers inherit its answer through the environment."""
+    known = os.environ.get("MFJAX_TEST_XLA_FLAGS_OK")
+    if known is not None:
+        return known == "1"
+    env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " " + flags).strip())
+    ok = subprocess.run([sys.executable, "-c", "import jax; jax.devices()"], env=env,
+                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL).returncode == 0
+    os.environ["MFJAX_TEST_XLA_FLAGS_OK"] = "1" if ok else "0"
+    return ok
+
 
 if os.environ.get("MFJAX_TEST_FAST_COMPILE", "1") != "0":
-    for flag in ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false"):
-        if flag.split("=")[0] not in os.environ.get("XLA_FLAGS", ""):
-            os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + flag).strip()
+    missing = [f for f in _FAST_FLAGS if f.split("=")[0] not in os.environ.get("XLA_FLAGS", "")]
+    if missing and _xla_accepts(" ".join(missing)):
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + " ".join(missing)).strip()
+    elif missing:
+        print("tests/conftest.py: this jaxlib rejects XLA_FLAGS " + " ".join(missing)
+              + "; compiling with its defaults", file=sys.stderr)
     import jax
 
     _cache = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
