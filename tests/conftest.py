@@ -34,9 +34,10 @@ _FAST_FLAGS = ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitt
 
 def _xla_accepts(flags: str) -> bool:
     """Whether this jaxlib starts with `flags` in XLA_FLAGS. An unknown flag ends the
-    process at the back end's start with exit status 1 and no message (seen with jaxlib
-    0.11.2 on a GPU machine), so the suite would die before running a test. One check in
-    a subprocess; xdist workers inherit its answer through the environment."""
+    process at the back end's start with status 1, and pytest's capture hides XLA's
+    message: on the GPU machine's jaxlib 0.11.2 the suite ended so before any test, and
+    ran with these flags off. One check in a subprocess; the xdist workers inherit its
+    answer through the environment."""
     known = os.environ.get("MFJAX_TEST_XLA_FLAGS_OK")
     if known is not None:
         return known == "1"
@@ -50,7 +51,7 @@ def _xla_accepts(flags: str) -> bool:
 if os.environ.get("MFJAX_TEST_FAST_COMPILE", "1") != "0":
     missing = [f for f in _FAST_FLAGS if f.split("=")[0] not in os.environ.get("XLA_FLAGS", "")]
     if missing and _xla_accepts(" ".join(missing)):
-        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + " ".join(missing)).strip()
+        os.environ["XLA_FLAGS"] = " ".join([os.environ.get("XLA_FLAGS", ""), *missing]).strip()
     elif missing:
         print("tests/conftest.py: this jaxlib rejects XLA_FLAGS " + " ".join(missing)
               + "; compiling with its defaults", file=sys.stderr)

@@ -11,10 +11,11 @@ threads between a colour's reads and writes (two barriers a colour). The bending
 `step._solve`) can follow in the same kernel. The arithmetic and its order are those of
 the XLA code it replaces.
 
-`coloured_sweeps` is the entry point (`SimParams.stretch_kernel` "pallas", or "auto" on a GPU). On other back
-ends it runs the same kernel body in Pallas's interpreter (slow; for tests). Its
-derivative is that of the XLA passes (`reference_sweeps`), recomputed in the backward
-pass (`jax.custom_vjp`), so `jax.grad` through a rollout works with either kernel.
+`coloured_sweeps` is the entry point (`SimParams.stretch_kernel` "pallas", or the default
+"auto" on a GPU). On other back ends it runs the same kernel body in Pallas's interpreter
+(slow; for tests). Its derivative is that of the XLA passes (`reference_sweeps`),
+recomputed in the backward pass (`jax.custom_vjp`), so `jax.grad` through a rollout works
+with either kernel.
 """
 
 from __future__ import annotations
