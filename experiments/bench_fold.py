@@ -100,13 +100,9 @@ def main(argv=None) -> int:
         raise SystemExit(f"--set / --regrasps: {e}")
     from mfjax import sim
     from mfjax.sim import stretch_kernel
-    sim_params = None
-    if args.stretch_solver or args.stretch_kernel:
-        sim_params = sim.SimParams(
-            stretch_solver=args.stretch_solver or sim.SimParams.stretch_solver,
-            stretch_kernel=args.stretch_kernel or sim.SimParams.stretch_kernel)
-    used = sim_params or sim.SimParams()
-    kernel = stretch_kernel.resolved(used)
+    chosen = (("stretch_solver", args.stretch_solver), ("stretch_kernel", args.stretch_kernel))
+    sim_params = sim.SimParams(**{k: v for k, v in chosen if v})
+    kernel = stretch_kernel.resolved(sim_params)
     for b in args.batches:
         garments = sample_garments(args.seed, args.category, b, resolution=args.resolution)
         t0 = time.perf_counter()
@@ -128,7 +124,7 @@ def main(argv=None) -> int:
                 "seconds_per_garment": round(sec / b, 3),
                 "garments_per_min": round(60.0 * b / sec, 1), "regrasps": config.regrasps,
                 "loop_overrides": dict(over),
-                "stretch_solver": used.stretch_solver, "stretch_kernel": kernel}
+                "stretch_solver": sim_params.stretch_solver, "stretch_kernel": kernel}
         if args.oracle:
             t0 = time.perf_counter()
             episode.run_oracle(garments, task_ids)
