@@ -71,6 +71,11 @@ def parse_args(argv=None):
                    help="seconds process 0 waits for the other processes' shards (default: forever)")
     p.add_argument("--compile-cache", default=None,
                    help="persistent XLA compilation cache directory (reused across runs)")
+    p.add_argument("--stretch-kernel", choices=("auto", "xla", "pallas"), default="auto",
+                   help="SimParams.stretch_kernel: the Gauss-Seidel stretch sweeps as one fused "
+                        "Pallas kernel (pallas), as XLA passes (xla), or the kernel on GPUs "
+                        "only (auto); the two agree to rounding, so shards made with one and "
+                        "the other are not byte-identical")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p.parse_args(argv)
 
@@ -178,14 +183,19 @@ def main(argv=None) -> int:
     if workers is None:
         accel = jax.local_devices()[0].platform != "cpu"
         workers = min(15, (os.cpu_count() or 1) - 1) if accel else 0
+    from mfjax import sim
+    from mfjax.sim import stretch_kernel
+    sim_params = sim.SimParams(stretch_kernel=args.stretch_kernel)
     pid, nproc = args.process_id, args.num_processes
     print(json.dumps({"out": args.out, "process": pid, "num_processes": nproc,
                       "shards": len(gen.plan_shards(config)),
                       "trajectories": gen.num_trajectories(config), "workers": workers,
-                      "devices": [str(d) for d in jax.local_devices()]}), flush=True)
+                      "devices": [str(d) for d in jax.local_devices()],
+                      "stretch_kernel": stretch_kernel.resolved(sim_params)}), flush=True)
     t0 = time.time()
     try:
-        summary = gen.generate_dataset(config, args.out, process_index=pid, process_count=nproc,
+        summary = gen.generate_dataset(config, args.out, sim_params=sim_params,
+                                       process_index=pid, process_count=nproc,
                                        workers=workers, max_shards=args.max_shards,
                                        progress=not args.no_progress)
     except ValueError as e:  # e.g. the directory holds a dataset of another config

@@ -109,6 +109,7 @@ def test_generation_reports_and_validates(base, capsys):
     path, stdout, _ = base
     lines = _json_lines(stdout)
     assert lines[0]["trajectories"] == 5 and lines[0]["shards"] == 3
+    assert lines[0]["stretch_kernel"] == "xla"  # "auto" on the CPU
     made = lines[1]
     assert made["trajectories_made"] + made["dropped_nonfinite"] == 5
     final = lines[-1]
@@ -306,4 +307,7 @@ def test_bad_arguments_exit_2(capsys):
     assert gen_data.main(["--out", "/tmp/x", "--categories", "socks"]) == 2
     assert gen_data.main(["--out", "/tmp/x", "--garments", "pants:3"]) == 2
     assert gen_data.main([]) == 2
+    with pytest.raises(SystemExit) as e:  # argparse's choices
+        gen_data.main(["--out", "/tmp/x", "--stretch-kernel", "triton"])
+    assert e.value.code == 2
     assert gen_data.main(["--out", "/tmp/x", "--num-processes", "2", "--process-id", "2"]) == 2
