@@ -311,3 +311,18 @@ def test_bad_arguments_exit_2(capsys):
         gen_data.main(["--out", "/tmp/x", "--stretch-kernel", "triton"])
     assert e.value.code == 2
     assert gen_data.main(["--out", "/tmp/x", "--num-processes", "2", "--process-id", "2"]) == 2
+
+
+@pytest.mark.parametrize("kernel", ["xla", "pallas"])
+def test_stretch_kernel_flag_reaches_the_generator(kernel, monkeypatch, capsys, tmp_path):
+    seen = {}
+
+    def fake_generate(config, root, *, sim_params=None, **kw):
+        seen["params"] = sim_params
+        raise ValueError("stopped by the test")  # main reports it and exits 2
+
+    monkeypatch.setattr(gen, "generate_dataset", fake_generate)
+    rc = gen_data.main(["--out", str(tmp_path / "ds"), "--garments", "pants=1",
+                        "--stretch-kernel", kernel, "--no-progress"])
+    assert rc == 2 and "stopped by the test" in capsys.readouterr().err
+    assert seen["params"].stretch_kernel == kernel
