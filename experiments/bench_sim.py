@@ -32,6 +32,7 @@ import numpy as np
 
 from mfjax import sim
 from mfjax.sim import stretch_kernel
+from mfjax.sim.params import STRETCH_KERNELS, STRETCH_SOLVERS
 
 
 def _meshes(n_garments: int, use_garments: bool, side: int):
@@ -200,9 +201,10 @@ def main(argv=None):
   ap.add_argument("--garments", action="store_true",
                   help="procedural T-shirts instead of the two-layer grid cloth")
   ap.add_argument("--side", type=int, default=32, help="grid cloth side (2 side^2 - 2 side verts)")
-  ap.add_argument("--stretch-solver", default="gauss_seidel", choices=["jacobi", "gauss_seidel"])
-  ap.add_argument("--stretch-kernel", default="auto", choices=["auto", "xla", "pallas"],
-                  help="Gauss-Seidel sweeps as XLA passes or one Pallas kernel (GPU)")
+  ap.add_argument("--stretch-solver", default="gauss_seidel", choices=STRETCH_SOLVERS)
+  ap.add_argument("--stretch-kernel", default="auto", choices=STRETCH_KERNELS,
+                  help="Gauss-Seidel sweeps as XLA passes, one Pallas kernel, or (auto) the "
+                       "kernel on a GPU")
   ap.add_argument("--vertex-capacity", type=int, default=None,
                   help="pad every garment to this many vertices (default: the largest's)")
   ap.add_argument("--oracle", type=int, default=0,
