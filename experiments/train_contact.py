@@ -4,6 +4,7 @@
   python -m experiments.train_contact --data DIR --workdir DIR --eval-only
   python -m experiments.train_contact --synthetic 400 --workdir DIR   # no dataset needed
   python -m experiments.train_contact --data DIR --workdir DIR --init-from data/checkpoints/contact
+      [--model-override '{"heat_sigma": 0.05}']   # a fine-tune may change the loss fields
 
 Runs data-parallel over every local device (batch sharded, parameters replicated);
 restarts from the latest checkpoint in --workdir with the same data order. Writes
@@ -56,7 +57,8 @@ def parse_args(argv=None):
                         "contacts; 10: mid-fold); eval.json also reports each alone")
     p.add_argument("--init-from", help="saved contact model stem (e.g. data/checkpoints/contact) "
                                        "whose parameters and model config start a fresh run "
-                                       "(fine-tuning); ignored when the run resumes")
+                                       "(fine-tuning; --model-override may change only the "
+                                       "loss fields); ignored when the run resumes")
     p.add_argument("--nms-min-neighbors", type=int,
                    help="default: 10 (MetaFold) scaled by num_points / 2048")
     p.add_argument("--primary-min-motion", type=float,
@@ -68,10 +70,15 @@ def parse_args(argv=None):
 def model_config(args):
     from mfjax.models import contact_cvae as cc
     if args.init_from:
-        if json.loads(args.model_override):
-            raise SystemExit("train_contact: --init-from takes the model config from the saved "
-                             "model; drop --model-override")
-        return cc.contact_config(args.init_from)
+        # The saved parameters fix the architecture; the loss's settings may change.
+        over = json.loads(args.model_override)
+        shape = sorted(set(over) - set(cc.LOSS_FIELDS))
+        if shape:
+            raise SystemExit(f"train_contact: --init-from takes the architecture from the "
+                             f"saved model; --model-override may only set loss fields "
+                             f"{list(cc.LOSS_FIELDS)}, not {shape}")
+        cfg = cc.contact_config(args.init_from)
+        return cc.ContactConfig.from_dict({**cfg.to_dict(), **over}) if over else cfg
     preset = PRESETS[args.model]
     if preset == "tiny":
         cfg = cc.tiny_config(args.num_points)

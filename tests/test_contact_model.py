@@ -262,9 +262,15 @@ def test_init_from_a_saved_contact_model_fine_tunes_it(tmp_path):
     config = json.loads((tmp_path / "ft" / "config.json").read_text())
     assert config["init_from"] == str(tmp_path / "base" / "contact")
     other = dataclasses.replace(cfg, latent_dim=cfg.latent_dim + 1)
-    with pytest.raises(ValueError, match="init_from .* differs"):
+    with pytest.raises(ValueError, match="init_from .* architecture differs"):
         tr.train(None, tmp_path / "bad", other, tc, records=recs, progress=False,
                  time_limit_s=0.0, init_from=tmp_path / "base" / "contact")
+    # The loss's settings (targets, weights) may change: same parameters, new loss.
+    sharper = dataclasses.replace(cfg, heat_sigma=cfg.heat_sigma / 2, kl_weight=0.02)
+    ft2 = tr.train(None, tmp_path / "ft2", sharper, tc, records=recs, progress=False,
+                   time_limit_s=0.0, init_from=tmp_path / "base" / "contact")
+    assert int(ft2.step) == 1 and gap(ft2.params, saved) <= 1.5 * tc.lr
+    assert cc.contact_config(tmp_path / "ft2" / "contact").heat_sigma == sharper.heat_sigma
 
 
 def test_benchmark_ensemble_reports(setup):

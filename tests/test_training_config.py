@@ -48,3 +48,18 @@ def test_eval_only_with_init_from_is_refused(cli, tmp_path, capsys):
                "--init-from", "data/checkpoints/" + cli.split("_")[1]])
     assert rc == 2
     assert "--eval-only evaluates the model in --workdir" in capsys.readouterr().err
+
+
+def test_train_contact_init_from_takes_only_loss_overrides():
+    # The saved parameters fix the architecture; the loss fields may be overridden.
+    from experiments import train_contact
+    from mfjax.models import contact_cvae as cc
+    shipped = cc.contact_config("data/checkpoints/contact")
+    args = train_contact.parse_args(["--init-from", "data/checkpoints/contact",
+                                     "--model-override", '{"heat_sigma": 0.05}'])
+    cfg = train_contact.model_config(args)
+    assert cfg.heat_sigma == 0.05 and cfg.architecture() == shipped.architecture()
+    args = train_contact.parse_args(["--init-from", "data/checkpoints/contact",
+                                     "--model-override", '{"latent_dim": 8}'])
+    with pytest.raises(SystemExit, match="latent_dim"):
+        train_contact.model_config(args)

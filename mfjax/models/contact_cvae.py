@@ -42,6 +42,10 @@ from mfjax.models import pointnet2 as pn2
 # ManiFM's cloth properties: friction, stretch stiffness, bend stiffness.
 CLOTH_PHYSICS = (0.5, 500.0, 0.01)
 NUM_INPUT_FEATURES = 17  # xyz 3, normal 3, motion 3, |motion| 1, scale 1, physics 3, masks 3
+# ContactConfig fields that set only the training targets and loss, not the parameters
+# (a fine-tune may change them).
+LOSS_FIELDS = ("heat_sigma", "heat_weight", "heat_pos_weight", "direction_weight",
+               "kl_weight", "kl_anneal_steps")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,6 +87,11 @@ class ContactConfig:
             raise ValueError(f"ContactConfig.ensemble_chunk must be >= 0, got {self.ensemble_chunk}")
         if self.heat_sigma <= 0:
             raise ValueError(f"ContactConfig.heat_sigma must be > 0, got {self.heat_sigma}")
+
+    def architecture(self) -> dict[str, Any]:
+        """The fields that shape the parameters and the forward pass: `to_dict` less
+        `LOSS_FIELDS` (two configs with equal architectures share parameters)."""
+        return {k: v for k, v in self.to_dict().items() if k not in LOSS_FIELDS}
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)

@@ -244,9 +244,10 @@ def train(data_root: str | Path | None, workdir: str | Path, model_config: cc.Co
     metrics = MetricsWriter(workdir / "metrics.jsonl")
     if init_from is not None and ckpt.latest_step() is None:
         params, start_config = cc.load_contact(init_from)
-        if start_config != model_config:
-            raise ValueError(f"init_from {init_from}: its ContactConfig differs from the "
-                             f"run's ({start_config} vs {model_config})")
+        if start_config.architecture() != model_config.architecture():
+            raise ValueError(f"init_from {init_from}: its ContactConfig's architecture "
+                             f"differs from the run's ({start_config} vs {model_config}); "
+                             f"only {cc.LOSS_FIELDS} may change")
         params = jax.tree.map(jnp.asarray, params)
     else:
         params = jax.jit(cc.init_params, static_argnums=(0, 2))(
