@@ -71,11 +71,16 @@ def parse_args(argv=None):
                    help="seconds process 0 waits for the other processes' shards (default: forever)")
     p.add_argument("--compile-cache", default=None,
                    help="persistent XLA compilation cache directory (reused across runs)")
-    p.add_argument("--stretch-kernel", choices=("auto", "xla", "pallas"), default="auto",
-                   help="SimParams.stretch_kernel: the Gauss-Seidel stretch sweeps as one fused "
-                        "Pallas kernel (pallas), as XLA passes (xla), or the kernel on GPUs "
-                        "only (auto); the two agree to rounding, so shards made with one and "
-                        "the other are not byte-identical")
+    # XLA by default: generation compiles a fold for every category's capacities and runs
+    # each for only a few seconds a shard, so compilation is most of a GPU run, and the
+    # fused kernel's is the longer (session 30: no shard in 330 s with it; session 31: the
+    # first shard after 148 s with the XLA passes, then 29 trajectories/s).
+    p.add_argument("--stretch-kernel", choices=("auto", "xla", "pallas"), default="xla",
+                   help="SimParams.stretch_kernel: the Gauss-Seidel stretch sweeps as XLA "
+                        "passes (xla, the default: they compile faster, and compilation is "
+                        "most of a generation run), as one fused Pallas kernel (pallas), or "
+                        "the kernel on GPUs only (auto); the two agree to rounding, so shards "
+                        "made with one and the other are not byte-identical")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p.parse_args(argv)
 

@@ -109,7 +109,7 @@ def test_generation_reports_and_validates(base, capsys):
     path, stdout, _ = base
     lines = _json_lines(stdout)
     assert lines[0]["trajectories"] == 5 and lines[0]["shards"] == 3
-    assert lines[0]["stretch_kernel"] == "xla"  # "auto" on the CPU
+    assert lines[0]["stretch_kernel"] == "xla"  # the default
     made = lines[1]
     assert made["trajectories_made"] + made["dropped_nonfinite"] == 5
     final = lines[-1]
@@ -313,8 +313,9 @@ def test_bad_arguments_exit_2(capsys):
     assert gen_data.main(["--out", "/tmp/x", "--num-processes", "2", "--process-id", "2"]) == 2
 
 
-@pytest.mark.parametrize("kernel", ["xla", "pallas"])
+@pytest.mark.parametrize("kernel", ["xla", "pallas", "auto", None])
 def test_stretch_kernel_flag_reaches_the_generator(kernel, monkeypatch, capsys, tmp_path):
+    # None: the flag left out, whose default is the XLA passes (they compile faster).
     seen = {}
 
     def fake_generate(config, root, *, sim_params=None, **kw):
@@ -322,7 +323,8 @@ def test_stretch_kernel_flag_reaches_the_generator(kernel, monkeypatch, capsys, 
         raise ValueError("stopped by the test")  # main reports it and exits 2
 
     monkeypatch.setattr(gen, "generate_dataset", fake_generate)
-    rc = gen_data.main(["--out", str(tmp_path / "ds"), "--garments", "pants=1",
-                        "--stretch-kernel", kernel, "--no-progress"])
+    flag = [] if kernel is None else ["--stretch-kernel", kernel]
+    rc = gen_data.main(["--out", str(tmp_path / "ds"), "--garments", "pants=1", "--no-progress"]
+                       + flag)
     assert rc == 2 and "stopped by the test" in capsys.readouterr().err
-    assert seen["params"].stretch_kernel == kernel
+    assert seen["params"].stretch_kernel == (kernel or "xla")
