@@ -4,7 +4,7 @@
   python -m experiments.train_contact --data DIR --workdir DIR --eval-only
   python -m experiments.train_contact --synthetic 400 --workdir DIR   # no dataset needed
   python -m experiments.train_contact --data DIR --workdir DIR --init-from data/checkpoints/contact
-      [--model-override '{"heat_sigma": 0.05}']   # a fine-tune may change the loss fields
+      [--model-override '{"heat_sigma": 0.03}']   # a fine-tune may change the loss fields
 
 Runs data-parallel over every local device (batch sharded, parameters replicated);
 restarts from the latest checkpoint in --workdir with the same data order. Writes

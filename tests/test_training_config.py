@@ -56,9 +56,10 @@ def test_train_contact_init_from_takes_only_loss_overrides():
     from mfjax.models import contact_cvae as cc
     shipped = cc.contact_config("data/checkpoints/contact")
     args = train_contact.parse_args(["--init-from", "data/checkpoints/contact",
-                                     "--model-override", '{"heat_sigma": 0.05}'])
+                                     "--model-override", '{"heat_sigma": 0.03}'])
     cfg = train_contact.model_config(args)
-    assert cfg.heat_sigma == 0.05 and cfg.architecture() == shipped.architecture()
+    assert shipped.heat_sigma != 0.03  # else the check below could not fail
+    assert cfg.heat_sigma == 0.03 and cfg.architecture() == shipped.architecture()
     args = train_contact.parse_args(["--init-from", "data/checkpoints/contact",
                                      "--model-override", '{"latent_dim": 8}'])
     with pytest.raises(SystemExit, match="latent_dim"):
