@@ -69,26 +69,21 @@ def parse_args(argv=None):
 
 def model_config(args):
     from mfjax.models import contact_cvae as cc
+    over = json.loads(args.model_override)
     if args.init_from:
         # The saved parameters fix the architecture; the loss's settings may change.
-        over = json.loads(args.model_override)
         shape = sorted(set(over) - set(cc.LOSS_FIELDS))
         if shape:
             raise SystemExit(f"train_contact: --init-from takes the architecture from the "
                              f"saved model; --model-override may only set loss fields "
                              f"{list(cc.LOSS_FIELDS)}, not {shape}")
         cfg = cc.contact_config(args.init_from)
-        return cc.ContactConfig.from_dict({**cfg.to_dict(), **over}) if over else cfg
-    preset = PRESETS[args.model]
-    if preset == "tiny":
+    elif PRESETS[args.model] == "tiny":
         cfg = cc.tiny_config(args.num_points)
     else:
-        cfg = cc.ContactConfig(**preset)
-    over = json.loads(args.model_override)
+        cfg = cc.ContactConfig(**PRESETS[args.model])
     if over:
-        d = cfg.to_dict()
-        d.update(over)
-        cfg = cc.ContactConfig.from_dict(d)
+        cfg = cc.ContactConfig.from_dict({**cfg.to_dict(), **over})
     return cfg
 
 
