@@ -412,8 +412,18 @@ def main(argv=None) -> int:
             continue
         zs = zero_shot_garments(args, c, n)
         if zs:
-            rows = run(zs, c, plan, ABLATIONS[MAIN], "I-zero-shot")
-            table1.append({"category": c, "set": "zero-shot (out-of-range shapes)", **summarize(rows)})
+            # The oracle on the same out-of-range shapes: what the heuristic fold itself
+            # reaches there, so the loop's zero-shot row reads against its own bound.
+            zs_oracle = episode.run_oracle(zs, stages_for(c), round_to=round_to(args))
+            zs_finals = {g.name: zs_oracle["final"][b] for b, g in enumerate(zs)}
+            zrows = [episode.score(c, g, zs_oracle["final"][b]) for b, g in enumerate(zs)]
+            for g, r in zip(zs, zrows):
+                episodes.write(json.dumps({**r, "garment": g.name, "category": c,
+                                           "table": "I-zero-shot-oracle"}) + "\n")
+            table1.append({"category": c, "set": "zero-shot oracle (heuristic)", **summarize(zrows)})
+            rows = run(zs, c, plan, ABLATIONS[MAIN], "I-zero-shot", zs_finals, default_text[c])
+            table1.append({"category": c, "set": "zero-shot (out-of-range shapes)", **summarize(rows),
+                           "iou_with_oracle": rate([r["iou"] for r in rows])})
         # Table II: the same garments, the instruction phrased with seen vs unseen
         # templates. The fold is a deterministic function of (garment, seed, matched
         # stages), so a garment whose instruction matches the default stages reuses its

@@ -51,7 +51,17 @@ def test_tables_are_the_means_of_their_episodes(quick_run):
     _, out = quick_run
     eps = [json.loads(line) for line in open(os.path.join(out, "episodes.jsonl"))]
     t1 = {r["set"]: r for r in read_csv(os.path.join(out, "table1.csv"))}
-    assert {"oracle (heuristic)", "held-out garments", "zero-shot (out-of-range shapes)"} <= set(t1)
+    assert {"oracle (heuristic)", "held-out garments", "zero-shot oracle (heuristic)",
+            "zero-shot (out-of-range shapes)"} <= set(t1)
+    # The zero-shot rows: the oracle's fold of the same out-of-range shapes, and the loop's
+    # IoU with it.
+    zs = [e for e in eps if e["table"] == "I-zero-shot"]
+    zs_oracle = [e for e in eps if e["table"] == "I-zero-shot-oracle"]
+    assert len(zs) == len(zs_oracle) == 1 and zs[0]["garment"] == zs_oracle[0]["garment"]
+    assert 0.0 <= zs[0]["iou"] <= 1.0
+    assert float(t1["zero-shot (out-of-range shapes)"]["iou_with_oracle"]) == pytest.approx(zs[0]["iou"])
+    for key in ("rectangularity", "area_ratio"):
+        assert float(t1["zero-shot oracle (heuristic)"][key]) == pytest.approx(zs_oracle[0][key])
     held = [e for e in eps if e["table"] == "I-held-out"]
     assert len(held) == 1
     for key in ("rectangularity", "area_ratio", "success"):
