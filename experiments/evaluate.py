@@ -85,6 +85,10 @@ def parse_args(argv=None):
                         "2 the paper's 10 frames, 3 5 frames, 4 next step, 5 w/o contact "
                         "model, 6 w/o closed loop), comma-separated, e.g. 1,3; default all "
                         "(--quick: 1 and 6); so the table can be run in parts")
+    p.add_argument("--ablations-only", action="store_true",
+                   help="only Table III's rows (--ablations) on the held-out garments: no "
+                        "oracle, no Tables I, II, IV, V (another part of the tables, e.g. "
+                        "in parallel with a --no-ablations run)")
     p.add_argument("--grasp-stack", nargs="?", const="all", default=None,
                    choices=tuple(GRASP_STACK),
                    help="where grippers pinch the whole cloth stack at each contact "
@@ -379,8 +383,16 @@ def main(argv=None) -> int:
     n_stages = args.stage_garments if args.stage_garments is not None else (1 if args.quick else n)
     if args.arm_only:
         ablations = {}
+    if args.ablations_only and (args.arm_only or args.stages_only or not ablations):
+        raise SystemExit("evaluate: --ablations-only needs Table III rows and excludes "
+                         "--arm-only, --stages-only and --no-ablations")
     for c in tqdm(cats, desc="categories"):
         held = held_out_garments(args, c, n)
+        if args.ablations_only:
+            for name, kw in ablations.items():
+                rows = run(held, c, list(stages_for(c)), kw, f"III-{name}")
+                table3.append({"category": c, "method": name, **summarize(rows)})
+            continue
         oracle = episode.run_oracle(held, stages_for(c), round_to=round_to(args))
         oracle_finals = {g.name: oracle["final"][b] for b, g in enumerate(held)}
         orows = [episode.score(c, g, oracle["final"][b]) for b, g in enumerate(held)]
@@ -500,9 +512,11 @@ def main(argv=None) -> int:
     text += (f"Garments per category: {n}; seed {args.seed}; "
              f"{'quick (CPU) run' if args.quick else 'full run'}; "
              f"loop switches {loop_switches(args)}; {time.time() - t0:.0f} s.\n\n")
-    text += "## Table I: categories\n\n" + md(table1, ["category", "set", "n", "rectangularity",
-                                                     "area_ratio", "success", "iou_with_oracle"])
-    text += "\n## Table II: seen vs unseen instruction phrasings\n\n" + md(
+    if table1:
+        text += "## Table I: categories\n\n" + md(table1, ["category", "set", "n", "rectangularity",
+                                                         "area_ratio", "success", "iou_with_oracle"])
+    if not args.ablations_only:
+        text += "\n## Table II: seen vs unseen instruction phrasings\n\n" + md(
         table2, ["category", "phrasing", "n", "matched_default_plan", "rectangularity",
                  "area_ratio", "success"]) if table2 else (
         "" if args.stages_only or args.arm_only else "\n## Table II: skipped (no sentence encoder)\n")

@@ -186,3 +186,22 @@ def test_ablation_rows_select_table_three_in_parts():
             rows("--ablations", bad)
     with pytest.raises(SystemExit, match="exclude each other"):
         rows("--ablations", "1", "--no-ablations")
+
+
+def test_ablations_only_runs_table_three_alone_and_agrees_with_the_full_run(quick_run, tmp_path):
+    _, full = quick_run
+    out = str(tmp_path / "ablations")
+    open_loop = list(evaluate.ABLATIONS).index("Ours w/o closed loop") + 1
+    rc = evaluate.main(["--quick", "--out", out, "--categories", CAT, "--garments", "1",
+                        "--resolution", "300", "--ablations-only", "--ablations", str(open_loop)])
+    assert rc == 0
+    text = open(os.path.join(out, "tables.md")).read()
+    assert "Table III" in text and "Table I:" not in text and "Table II:" not in text
+    assert not os.path.exists(os.path.join(out, "table1.csv"))
+    (row,) = read_csv(os.path.join(out, "table3.csv"))
+    ref = {r["method"]: r for r in read_csv(os.path.join(full, "table3.csv"))}[row["method"]]
+    # The same garment, seed and loop: the part equals the full run's row.
+    for key in ("rectangularity", "area_ratio", "success"):
+        assert float(row[key]) == pytest.approx(float(ref[key]), abs=1e-6), key
+    with pytest.raises(SystemExit, match="--ablations-only needs"):
+        evaluate.main(["--out", out, "--ablations-only", "--no-ablations"])
