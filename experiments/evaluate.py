@@ -19,7 +19,8 @@ garment per category. `--stages-only` runs the oracle and Table V only.
 
 `--ablations 1,3` runs only those rows of Table III and `--categories` only some
 categories, so the tables can be made in parts (each a few compilations of the loop);
-`--compile-cache DIR` keeps the compilations for a rerun or another part.
+`--compile-cache DIR` keeps the compilations for a rerun or another part; `--ablations-only`
+runs Table III's rows alone, beside a `--no-ablations` run of the other tables.
 
 Writes DIR/tables.md, DIR/table1.csv, DIR/table2.csv, DIR/table3.csv, DIR/table4.csv,
 DIR/table5.csv, DIR/episodes.jsonl (one line per folded garment, with the area ratio
@@ -462,7 +463,7 @@ def main(argv=None) -> int:
         for name, kw in ablations.items():
             rows = run(held, c, plan, kw, f"III-{name}")
             table3.append({"category": c, "method": name, **summarize(rows)})
-    if args.meshes:
+    if args.meshes and not args.ablations_only:
         from mfjax.garments import load_garment
         for fn in sorted(os.listdir(args.meshes)):
             try:
