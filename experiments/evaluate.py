@@ -309,6 +309,9 @@ def main(argv=None) -> int:
                          f"choose from {', '.join(CATS)}")
     if args.garments is not None and args.garments < 1:
         raise SystemExit(f"evaluate: --garments must be >= 1, got {args.garments}")
+    if args.ablations_only and (args.arm_only or args.stages_only or args.no_ablations):
+        raise SystemExit("evaluate: --ablations-only needs Table III rows and excludes "
+                         "--arm-only, --stages-only and --no-ablations")
     from experiments.gen_data import use_compile_cache
     use_compile_cache(args.compile_cache)
     from mfjax import metrics, render
@@ -376,6 +379,23 @@ def main(argv=None) -> int:
                     titles.append(f"{category} {'ok' if r['success'] else 'fail'}")
         return rows
 
+    def run_oracle(garments, category, tag=None):
+        """The heuristic fold of `garments`: (its run, finals by garment name, score rows);
+        with `tag` the rows also go to episodes.jsonl."""
+        oracle = episode.run_oracle(garments, stages_for(category), round_to=round_to(args))
+        finals_by_name = {g.name: oracle["final"][b] for b, g in enumerate(garments)}
+        rows = [episode.score(category, g, oracle["final"][b]) for b, g in enumerate(garments)]
+        if tag is not None:
+            for g, r in zip(garments, rows):
+                episodes.write(json.dumps({**r, "garment": g.name, "category": category,
+                                           "table": tag}) + "\n")
+        return oracle, finals_by_name, rows
+
+    def run_ablations(held, category, plan):
+        for name, kw in ablations.items():
+            rows = run(held, category, plan, kw, f"III-{name}")
+            table3.append({"category": category, "method": name, **summarize(rows)})
+
     default_text = {c: ", then ".join(
         sample_instruction(t, 0, "seen") for t in stages_for(c)) for c in CATS}
     table1, table2, table3, table4, table5 = [], [], [], [], []
@@ -384,21 +404,14 @@ def main(argv=None) -> int:
     n_stages = args.stage_garments if args.stage_garments is not None else (1 if args.quick else n)
     if args.arm_only:
         ablations = {}
-    if args.ablations_only and (args.arm_only or args.stages_only or not ablations):
-        raise SystemExit("evaluate: --ablations-only needs Table III rows and excludes "
-                         "--arm-only, --stages-only and --no-ablations")
     for c in tqdm(cats, desc="categories"):
         held = held_out_garments(args, c, n)
-        if args.ablations_only:
-            for name, kw in ablations.items():
-                rows = run(held, c, list(stages_for(c)), kw, f"III-{name}")
-                table3.append({"category": c, "method": name, **summarize(rows)})
-            continue
-        oracle = episode.run_oracle(held, stages_for(c), round_to=round_to(args))
-        oracle_finals = {g.name: oracle["final"][b] for b, g in enumerate(held)}
-        orows = [episode.score(c, g, oracle["final"][b]) for b, g in enumerate(held)]
-        table1.append({"category": c, "set": "oracle (heuristic)", **summarize(orows)})
         plan = list(stages_for(c))
+        if args.ablations_only:
+            run_ablations(held, c, plan)
+            continue
+        oracle, oracle_finals, orows = run_oracle(held, c)
+        table1.append({"category": c, "set": "oracle (heuristic)", **summarize(orows)})
         if with_stages and n_stages > 0:
             table5 += stage_table(planner, held[:n_stages], c, plan, oracle, encoder or text_encoder,
                                   args, episodes)
@@ -427,12 +440,7 @@ def main(argv=None) -> int:
         if zs:
             # The oracle on the same out-of-range shapes: what the heuristic fold itself
             # reaches there, so the loop's zero-shot row reads against its own bound.
-            zs_oracle = episode.run_oracle(zs, stages_for(c), round_to=round_to(args))
-            zs_finals = {g.name: zs_oracle["final"][b] for b, g in enumerate(zs)}
-            zrows = [episode.score(c, g, zs_oracle["final"][b]) for b, g in enumerate(zs)]
-            for g, r in zip(zs, zrows):
-                episodes.write(json.dumps({**r, "garment": g.name, "category": c,
-                                           "table": "I-zero-shot-oracle"}) + "\n")
+            _, zs_finals, zrows = run_oracle(zs, c, tag="I-zero-shot-oracle")
             table1.append({"category": c, "set": "zero-shot oracle (heuristic)", **summarize(zrows)})
             rows = run(zs, c, plan, ABLATIONS[MAIN], "I-zero-shot", zs_finals, default_text[c])
             table1.append({"category": c, "set": "zero-shot (out-of-range shapes)", **summarize(rows),
@@ -460,9 +468,7 @@ def main(argv=None) -> int:
                                 f"II-{split}", None, text)
             table2.append({"category": c, "phrasing": split, "matched_default_plan": matched,
                            **summarize(rows)})
-        for name, kw in ablations.items():
-            rows = run(held, c, plan, kw, f"III-{name}")
-            table3.append({"category": c, "method": name, **summarize(rows)})
+        run_ablations(held, c, plan)
     if args.meshes and not args.ablations_only:
         from mfjax.garments import load_garment
         for fn in sorted(os.listdir(args.meshes)):
