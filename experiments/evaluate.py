@@ -340,7 +340,8 @@ def main(argv=None) -> int:
     os.makedirs(args.out, exist_ok=True)
     planner = episode.load_planner(args.cvae, args.contact)
     ablations = ablation_rows(args)
-    episodes = open(os.path.join(args.out, "episodes.jsonl"), "w")
+    # Line-buffered: a run stopped by a time limit keeps every episode it finished.
+    episodes = open(os.path.join(args.out, "episodes.jsonl"), "w", buffering=1)
     finals, titles = [], []
     t0 = time.time()
 
