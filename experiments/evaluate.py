@@ -317,7 +317,8 @@ def main(argv=None) -> int:
     from mfjax import metrics, render
     from mfjax.control import episode
     from mfjax.control.closed_loop import LoopConfig
-    from mfjax.language import InstructionError, match_instruction, sample_instruction, stages_for
+    from mfjax.language import (InstructionError, join_steps, match_instruction,
+                                sample_instruction, stages_for)
     from tqdm import tqdm
 
     try:  # the switches' bounds are LoopConfig's (checked before any model loads)
@@ -397,8 +398,8 @@ def main(argv=None) -> int:
             rows = run(held, category, plan, kw, f"III-{name}")
             table3.append({"category": category, "method": name, **summarize(rows)})
 
-    default_text = {c: ", then ".join(
-        sample_instruction(t, 0, "seen") for t in stages_for(c)) for c in CATS}
+    default_text = {c: join_steps([sample_instruction(t, 0, "seen") for t in stages_for(c)])
+                    for c in CATS}
     table1, table2, table3, table4, table5 = [], [], [], [], []
     with_arm = (args.arm or args.arm_only or not args.quick) and not args.no_arm
     with_stages = not (args.no_stages or args.arm_only)
@@ -453,8 +454,8 @@ def main(argv=None) -> int:
         for split in ("seen", "unseen") if text_encoder is not None else ():
             rows, matched = [], 0
             for j, g in enumerate(held):
-                text = ", then ".join(sample_instruction(t, args.seed + j, split)
-                                      for t in stages_for(c))
+                text = join_steps([sample_instruction(t, args.seed + j, split)
+                                   for t in stages_for(c)])
                 try:
                     m = match_instruction(text, category=c, encoder=text_encoder)
                 except InstructionError as e:

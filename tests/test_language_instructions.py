@@ -86,3 +86,18 @@ def test_sample_instruction_keys():
     rng = np.random.default_rng(0)
     assert sample_instruction("no-sleeve/bottom-up", rng) in all_phrasings("no-sleeve/bottom-up")
     assert set(CATEGORIES) == {"no-sleeve", "short-sleeve", "long-sleeve", "pants"}
+
+
+def test_join_steps_ends_the_sentence_once_and_splits_back():
+    from mfjax.language import join_steps, split_steps
+    steps = [sample_instruction(t, 5) for t in stages_for("short-sleeve")]
+    text = join_steps(steps)
+    assert ".," not in text and text.endswith(".") and not text.endswith("..")
+    assert text.count(", then ") == len(steps) - 1
+    assert [s.rstrip(".").lower() for s in split_steps(text)] == [
+        s.rstrip(".").lower() for s in steps]
+    assert join_steps(["fold the skirt up."]) == "fold the skirt up."
+    with pytest.raises(ValueError, match="at least one"):
+        join_steps([])
+    with pytest.raises(ValueError, match="empty step"):
+        join_steps(["fold it", " . "])

@@ -5,7 +5,7 @@ from mfjax.language.encoder import (MiniLMEncoder, TextEncoder, default_encoder,
                                     find_model_dir)
 from mfjax.language.instructions import (CATEGORIES, SPLITS, TASK_IDS, all_phrasings,
                                          canonical_description, check_split,
-                                         sample_instruction, stages_for, task_category,
+                                         join_steps, sample_instruction, stages_for, task_category,
                                          task_ids, task_method)
 from mfjax.language.matching import (MIN_SCORE, InstructionError, MatchResult,
                                      complete_plan, match_instruction, split_steps)
@@ -13,7 +13,7 @@ from mfjax.language.matching import (MIN_SCORE, InstructionError, MatchResult,
 __all__ = [
     "CachedEncoder", "default_cache_dir", "MiniLMEncoder", "TextEncoder",
     "default_encoder", "encode", "find_model_dir", "CATEGORIES", "SPLITS", "TASK_IDS",
-    "all_phrasings", "canonical_description", "check_split", "sample_instruction",
+    "all_phrasings", "canonical_description", "check_split", "join_steps", "sample_instruction",
     "stages_for", "task_category", "task_ids", "task_method", "MIN_SCORE",
     "InstructionError", "MatchResult", "complete_plan", "match_instruction", "split_steps",
 ]

@@ -193,6 +193,19 @@ def sample_instruction(task_id: str, key, split: str = "seen") -> str:
     return phr[_index(key, len(phr))]
 
 
+def join_steps(steps: Sequence[str]) -> str:
+    """One multi-stage instruction from stage phrasings, in order: "a, then b, then c."
+
+    Each step's own closing period is dropped so the sentence ends once, with the last.
+    """
+    if not steps:
+        raise ValueError("join_steps needs at least one step")
+    parts = [s.strip().rstrip(".").strip() for s in steps]
+    if not all(parts):
+        raise ValueError(f"join_steps got an empty step in {list(steps)!r}")
+    return ", then ".join(parts) + "."
+
+
 def check_split() -> None:
     """Raises ValueError if a seen and an unseen phrasing coincide (case-insensitive), or
     if the unseen nouns or prefixes overlap the seen ones."""
