@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 import time
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -43,7 +42,8 @@ from mfjax.models import contact_cvae as cc
 from mfjax.training import mesh as mesh_lib
 from mfjax.training.checkpoint import CheckpointManager
 from mfjax.training.config import JsonConfig
-from mfjax.training.metrics import MetricsWriter, Progress
+from mfjax.training.loop import run_steps
+from mfjax.training.metrics import MetricsWriter
 from mfjax.training.optim import make_optimizer, make_schedule
 from mfjax.training.order import batch_indices
 
@@ -264,39 +264,15 @@ def train(data_root: str | Path | None, workdir: str | Path, model_config: cc.Co
                        "devices": [str(d) for d in mesh.devices.flat], "num_records": r,
                        "load_s": load_s})
     bsh = mesh_lib.batch_sharding(mesh)
-    bar = Progress(start, tc.steps, "train_contact", enable=progress)
-    t_start = time.perf_counter()
-    t_log, n_log = t_start, 0
-    try:
-        for step in range(start, tc.steps):
-            idx = batch_indices(r, tc.batch_size, tc.seed, step).astype(np.int32)
-            state, terms = train_step(state, data, jax.device_put(idx, bsh),
-                                      model_config=model_config, tc=tc, mesh=mesh)
-            done = step + 1
-            n_log += 1
-            if done % tc.log_every == 0 or done == tc.steps:
-                vals = {k: float(v) for k, v in terms.items()}
-                now = time.perf_counter()
-                sps = n_log / max(now - t_log, 1e-9)
-                t_log, n_log = now, 0
-                metrics.write({"step": done, **vals, "steps_per_s": sps,
-                               "samples_per_s": sps * tc.batch_size})
-                if not math.isfinite(vals["loss"]):
-                    raise FloatingPointError(f"loss is {vals['loss']} at step {done}")
-                bar.update(0, loss=vals["loss"], heat=vals["heat_mse"], dir=vals["dir_loss"])
-            bar.update(1)
-            out_of_time = (time_limit_s is not None
-                           and time.perf_counter() - t_start > time_limit_s)
-            ckpt.maybe_save(done, state, force=(done == tc.steps) or out_of_time)
-            if on_step is not None:
-                on_step(done, terms)
-            if out_of_time and done < tc.steps:
-                metrics.write({"step": done, "event": "time_limit",
-                               "elapsed_s": time.perf_counter() - t_start})
-                break
-    finally:
-        bar.close()
-        ckpt.wait()
+    def step_fn(state, step):
+        idx = batch_indices(r, tc.batch_size, tc.seed, step).astype(np.int32)
+        return train_step(state, data, jax.device_put(idx, bsh), model_config=model_config,
+                          tc=tc, mesh=mesh)
+
+    state = run_steps(state, step_fn, start=start, steps=tc.steps, batch_size=tc.batch_size,
+                      log_every=tc.log_every, metrics=metrics, ckpt=ckpt, desc="train_contact",
+                      bar_terms={"loss": "loss", "heat": "heat_mse", "dir": "dir_loss"},
+                      progress=progress, time_limit_s=time_limit_s, on_step=on_step)
     cc.save_contact(workdir / "contact", jax.device_get(state.params), model_config,
                     metadata={"steps": int(state.step), "train": tc.to_dict()})
     ckpt.close()

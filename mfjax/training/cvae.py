@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 import time
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -35,7 +34,8 @@ from mfjax.training import mesh as mesh_lib
 from mfjax.training.camera_aug import camera_augment, fill_from_visible
 from mfjax.training.checkpoint import CheckpointManager
 from mfjax.training.config import JsonConfig
-from mfjax.training.metrics import MetricsWriter, Progress
+from mfjax.training.loop import run_steps
+from mfjax.training.metrics import MetricsWriter
 from mfjax.training.optim import make_optimizer, make_schedule
 from mfjax.training.order import batch_indices
 
@@ -427,36 +427,10 @@ def train(data_root: str | Path | Sequence[str | Path], workdir: str | Path,
                        "devices": [str(d) for d in trainer.mesh.devices.flat],
                        "num_records": len(ds), "num_texts": len(pool.texts),
                        "load_s": load_s})
-    bar = Progress(start, tc.steps, "train_cvae", enable=progress)
-    t_log, n_log = time.perf_counter(), 0
-    t_start = t_log
-    try:
-        for step in range(start, tc.steps):
-            state, terms = trainer.step(state, step)
-            done = step + 1
-            n_log += 1
-            if done % tc.log_every == 0 or done == tc.steps:
-                vals = {k: float(v) for k, v in terms.items()}
-                now = time.perf_counter()
-                sps = n_log / max(now - t_log, 1e-9)
-                t_log, n_log = now, 0
-                metrics.write({"step": done, **vals, "steps_per_s": sps,
-                               "samples_per_s": sps * tc.batch_size})
-                if not math.isfinite(vals["loss"]):
-                    raise FloatingPointError(f"loss is {vals['loss']} at step {done}")
-                bar.update(0, loss=vals["loss"], mse=vals["mse"])
-            bar.update(1)
-            out_of_time = max_seconds is not None and time.perf_counter() - t_start > max_seconds
-            ckpt.maybe_save(done, state, force=(done == tc.steps) or out_of_time)
-            if on_step is not None:
-                on_step(done, terms)
-            if out_of_time:
-                metrics.write({"step": done, "event": "stopped", "reason": "max_seconds",
-                               "max_seconds": max_seconds})
-                break
-    finally:
-        bar.close()
-        ckpt.wait()
+    state = run_steps(state, trainer.step, start=start, steps=tc.steps,
+                      batch_size=tc.batch_size, log_every=tc.log_every, metrics=metrics,
+                      ckpt=ckpt, desc="train_cvae", bar_terms={"loss": "loss", "mse": "mse"},
+                      progress=progress, time_limit_s=max_seconds, on_step=on_step)
     model_ckpt.save_params(workdir / "cvae", jax.device_get(state.params), model_config,
                            metadata={"steps": int(state.step), "train": tc.to_dict()})
     ckpt.close()
