@@ -40,6 +40,8 @@ import time
 
 import numpy as np
 
+from mfjax.control.cli import add_grasp_round_flags, grasp_round_switches
+
 CATS = ("no-sleeve", "short-sleeve", "long-sleeve", "pants")
 # Table III rows: name -> LoopConfig overrides. MAIN (LoopConfig's default: re-plan every
 # 15 frames) is every other table's loop; the paper's own loop re-plans every 10 frames
@@ -104,20 +106,7 @@ def parse_args(argv=None):
                         "plan by more than this mean distance (LoopConfig.replan_tolerance; "
                         "0: re-plan every segment; default: LoopConfig's); the full loop and "
                         "its re-planning rows only")
-    p.add_argument("--regrasps", type=int, default=None,
-                   help="extra grasp rounds a stage may run while a fresh plan after its "
-                        "settle still moves some point more than --regrasp-motion "
-                        "(LoopConfig.regrasps; 0: off; default: LoopConfig's); every row "
-                        "but the open loop's")
-    p.add_argument("--regrasp-motion", type=float, default=None,
-                   help="metres (LoopConfig.regrasp_motion; default: LoopConfig's)")
-    p.add_argument("--regrasp-length", type=float, default=None,
-                   help="also grasp again above this fraction of the garment's length "
-                        "(LoopConfig.regrasp_length; 0: off; default: LoopConfig's)")
-    p.add_argument("--contact-direction", choices=("on", "off"), default=None,
-                   help="turn each grasp's first segment to the contact model's direction "
-                        "(on) or follow the plan's path (off) (LoopConfig.contact_direction; "
-                        "default: LoopConfig's)")
+    add_grasp_round_flags(p, "; every row but the open loop's")
     p.add_argument("--arm", action="store_true", help="Table IV (arms vs floating) also in --quick")
     p.add_argument("--no-arm", action="store_true", help="skip Table IV")
     p.add_argument("--arm-only", action="store_true",
@@ -147,14 +136,9 @@ def loop_switches(args, mode: str = "full") -> dict:
         out["contact_primary_motion"] = args.contact_primary_motion
     if args.replan_tolerance is not None and mode == "full":
         out["replan_tolerance"] = args.replan_tolerance
-    if getattr(args, "regrasps", None) is not None and mode != "open_loop":
-        out["regrasps"] = args.regrasps
-    if getattr(args, "regrasp_motion", None) is not None:
-        out["regrasp_motion"] = args.regrasp_motion
-    if getattr(args, "regrasp_length", None) is not None:
-        out["regrasp_length"] = args.regrasp_length
-    if getattr(args, "contact_direction", None) is not None:
-        out["contact_direction"] = args.contact_direction == "on"
+    out.update(grasp_round_switches(args))
+    if mode == "open_loop":  # its row sets regrasps=0: a later round would plan again
+        out.pop("regrasps", None)
     return out
 
 

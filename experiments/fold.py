@@ -21,6 +21,8 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
+from mfjax.control.cli import add_grasp_round_flags, grasp_round_switches
+
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(prog="python -m experiments.fold", description=__doc__,
@@ -39,18 +41,7 @@ def parse_args(argv=None):
     p.add_argument("--replan-tolerance", type=float, default=0.0,
                    help="metres: re-plan only when the observed cloud has left the plan by "
                         "more than this mean distance (0: re-plan every segment; full mode)")
-    p.add_argument("--regrasps", type=int, default=None,
-                   help="extra grasp rounds a stage may run while a fresh plan after its "
-                        "settle still moves some point more than --regrasp-motion metres "
-                        "(default: LoopConfig's)")
-    p.add_argument("--regrasp-motion", type=float, default=None,
-                   help="metres (default: LoopConfig's)")
-    p.add_argument("--regrasp-length", type=float, default=None,
-                   help="also grasp again above this fraction of the garment's length "
-                        "(0: off; default: LoopConfig's)")
-    p.add_argument("--contact-direction", choices=("on", "off"), default=None,
-                   help="turn each grasp's first segment to the contact model's direction, or "
-                        "follow the plan's path (default: LoopConfig's)")
+    add_grasp_round_flags(p)
     p.add_argument("--robot", default="floating", choices=("floating", "arm"),
                    help="floating grippers, or two xArm6 arms executing them (drawn in the GIF)")
     p.add_argument("--observe", default="vertices", choices=("vertices", "camera"),
@@ -103,11 +94,7 @@ def main(argv=None) -> int:
     from mfjax.control.closed_loop import LoopConfig, replans_for
     from mfjax.language import InstructionError
 
-    switches = {k: v for k, v in (("regrasps", args.regrasps),
-                                  ("regrasp_motion", args.regrasp_motion),
-                                  ("regrasp_length", args.regrasp_length)) if v is not None}
-    if args.contact_direction is not None:
-        switches["contact_direction"] = args.contact_direction == "on"
+    switches = grasp_round_switches(args)
     if args.mode == "open_loop":  # one grasp round: a later one would observe and plan again
         switches.setdefault("regrasps", 0)
     try:  # LoopConfig.validate bounds the loop's flags

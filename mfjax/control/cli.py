@@ -1,0 +1,34 @@
+"""The closed loop's grasp-round switches on the command line, shared by
+`experiments.fold` and `experiments.evaluate` (defaults stay `LoopConfig`'s)."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_grasp_round_flags(p: argparse.ArgumentParser, regrasps_note: str = "") -> None:
+    """--regrasps, --regrasp-motion, --regrasp-length and --contact-direction, each
+    None unless given (so `LoopConfig`'s default holds). regrasps_note ends --regrasps'
+    help (e.g. which of a script's loops it applies to)."""
+    p.add_argument("--regrasps", type=int, default=None,
+                   help="extra grasp rounds a stage may run while a fresh plan after its "
+                        "settle still moves some point more than --regrasp-motion "
+                        "(LoopConfig.regrasps; 0: off; default: LoopConfig's)" + regrasps_note)
+    p.add_argument("--regrasp-motion", type=float, default=None,
+                   help="metres (LoopConfig.regrasp_motion; default: LoopConfig's)")
+    p.add_argument("--regrasp-length", type=float, default=None,
+                   help="also grasp again above this fraction of the garment's length "
+                        "(LoopConfig.regrasp_length; 0: off; default: LoopConfig's)")
+    p.add_argument("--contact-direction", choices=("on", "off"), default=None,
+                   help="turn each grasp's first segment to the contact model's direction "
+                        "(on) or follow the plan's path (off) (LoopConfig.contact_direction; "
+                        "default: LoopConfig's)")
+
+
+def grasp_round_switches(args: argparse.Namespace) -> dict:
+    """The `LoopConfig` fields the flags above set: only those given."""
+    out = {k: getattr(args, k, None) for k in ("regrasps", "regrasp_motion", "regrasp_length")}
+    out = {k: v for k, v in out.items() if v is not None}
+    if getattr(args, "contact_direction", None) is not None:
+        out["contact_direction"] = args.contact_direction == "on"
+    return out
