@@ -49,26 +49,6 @@ def parse_args(argv=None):
     return p.parse_args(argv)
 
 
-def loop_overrides(pairs) -> dict:
-    """`--set FIELD=VALUE` pairs as LoopConfig keyword arguments (values parsed as Python
-    literals, else kept as strings); unknown fields are refused with their name."""
-    import ast
-    import dataclasses
-    from mfjax.control.closed_loop import LoopConfig
-    fields = {f.name for f in dataclasses.fields(LoopConfig)}
-    out = {}
-    for pair in pairs:
-        key, sep, value = pair.partition("=")
-        if not sep or key not in fields:
-            raise SystemExit(f"--set {pair!r}: expected FIELD=VALUE with FIELD one of "
-                             f"LoopConfig's fields {sorted(fields)}")
-        try:
-            out[key] = ast.literal_eval(value)
-        except (ValueError, SyntaxError):
-            out[key] = value
-    return out
-
-
 def main(argv=None) -> int:
     args = parse_args(argv)
     import jax
@@ -83,6 +63,11 @@ def main(argv=None) -> int:
         raise SystemExit(f"unknown category {args.category!r}; expected one of {CATEGORIES}")
     if args.repeats < 1 or min(args.batches) < 1:
         raise SystemExit("--repeats and --batches must be >= 1")
+    from mfjax.control.cli import loop_overrides  # refused before the models load
+    try:
+        over = loop_overrides(args.set)
+    except ValueError as e:
+        raise SystemExit(str(e))
     encoder = None
     if args.embeddings:
         from mfjax.training.cvae import EmbeddingTable
@@ -91,7 +76,6 @@ def main(argv=None) -> int:
     planner = episode.load_planner(args.cvae, args.contact)
     task_ids = list(stages_for(args.category))
     stages = episode.stages_from_tasks(task_ids, encoder)
-    over = loop_overrides(args.set)
     if args.regrasps is not None:
         over["regrasps"] = args.regrasps
     try:

@@ -107,6 +107,11 @@ def parse_args(argv=None):
                         "0: re-plan every segment; default: LoopConfig's); the full loop and "
                         "its re-planning rows only")
     add_grasp_round_flags(p, "; every row but the open loop's")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="a LoopConfig field of the main loop (Tables I, II, IV, V and Table "
+                        "III's first row), e.g. --set replan_frames=20 (repeatable; "
+                        "max_replans then follows closed_loop.replans_for unless set too); "
+                        "Table III's other rows take it unless the row defines that field")
     p.add_argument("--arm", action="store_true", help="Table IV (arms vs floating) also in --quick")
     p.add_argument("--no-arm", action="store_true", help="skip Table IV")
     p.add_argument("--arm-only", action="store_true",
@@ -140,6 +145,24 @@ def loop_switches(args, mode: str = "full") -> dict:
     if mode == "open_loop":  # its row sets regrasps=0: a later round would plan again
         out.pop("regrasps", None)
     return out
+
+
+def row_config(name: str, row_kw: dict, args) -> tuple[dict, dict]:
+    """(LoopConfig fields, the --set fields applied) of Table III's row `name` (MAIN: every
+    other table's loop): the row's own fields, the switch flags', then --set's. A field
+    that a row other than MAIN defines itself (its mode, segment length, plan cap) stays
+    the row's. Raises ValueError for a bad --set or one that repeats a switch flag."""
+    from mfjax.control.cli import loop_overrides
+    from mfjax.control.closed_loop import replans_for
+    sets = loop_overrides(args.set)
+    switches = loop_switches(args, row_kw["mode"])
+    twice = sorted(set(sets) & set(loop_switches(args)))
+    if twice:
+        raise ValueError(f"--set {', '.join(twice)} repeats a flag that sets the same field")
+    if "replan_frames" in sets and "max_replans" not in sets:
+        sets["max_replans"] = replans_for(int(sets["replan_frames"]))
+    applied = {k: v for k, v in sets.items() if name == MAIN or k not in row_kw}
+    return {**row_kw, **switches, **applied}, applied
 
 
 def ablation_rows(args) -> dict:
@@ -254,8 +277,7 @@ def stage_table(planner, garments, category, task_ids, oracle, encoder, args, ep
     from mfjax.control.closed_loop import LoopConfig
 
     stages = episode.stages_from_tasks(task_ids, encoder)
-    config = LoopConfig(**ABLATIONS[MAIN],
-                        **loop_switches(args)).validate()
+    config = LoopConfig(**row_config(MAIN, ABLATIONS[MAIN], args)[0]).validate()
     per_stage = {t: [] for t in task_ids}
     t0 = time.time()
     for s, chunk, n in batches(garments, args):
@@ -305,9 +327,18 @@ def main(argv=None) -> int:
                                 sample_instruction, stages_for)
     from tqdm import tqdm
 
-    try:  # the switches' bounds are LoopConfig's (checked before any model loads)
-        LoopConfig(**ABLATIONS[MAIN], **loop_switches(args)).validate()
-    except ValueError as e:
+    # Every loop's fields, checked against LoopConfig's bounds before any model loads.
+    # Rows keep their names; one that --set changed says so in Table III.
+    try:
+        main_kw, main_set = row_config(MAIN, ABLATIONS[MAIN], args)
+        LoopConfig(**main_kw).validate()
+        ablations = {}
+        for name, kw in ablation_rows(args).items():
+            kw, applied = row_config(name, kw, args)
+            LoopConfig(**kw).validate()
+            label = name if not applied else f"{name} [set {', '.join(f'{k}={v}' for k, v in applied.items())}]"
+            ablations[label] = kw
+    except (TypeError, ValueError) as e:
         raise SystemExit(f"evaluate: {e}")
 
     encoder = None
@@ -324,7 +355,6 @@ def main(argv=None) -> int:
     n = args.garments or (2 if args.quick else 50)
     os.makedirs(args.out, exist_ok=True)
     planner = episode.load_planner(args.cvae, args.contact)
-    ablations = ablation_rows(args)
     # Line-buffered: a run stopped by a time limit keeps every episode it finished.
     episodes = open(os.path.join(args.out, "episodes.jsonl"), "w", buffering=1)
     finals, titles = [], []
@@ -332,7 +362,7 @@ def main(argv=None) -> int:
 
     def run(garments, category, task_ids, cfg_kw, tag, oracle_finals=None, instruction=None):
         stages = episode.stages_from_tasks(task_ids, encoder or text_encoder)
-        config = LoopConfig(**cfg_kw, **loop_switches(args, cfg_kw["mode"])).validate()
+        config = LoopConfig(**cfg_kw).validate()  # cfg_kw: a row_config
         rows = []
         t_run = time.time()
         for s, chunk, n_real in batches(garments, args):
@@ -403,13 +433,13 @@ def main(argv=None) -> int:
                                   args, episodes)
         if args.stages_only:
             continue
-        rows = run(held, c, plan, ABLATIONS[MAIN],
+        rows = run(held, c, plan, main_kw,
                    "I-held-out", oracle_finals, default_text[c])
         by_garment = {r["garment"]: r for r in rows}
         table1.append({"category": c, "set": "held-out garments", **summarize(rows),
                        "iou_with_oracle": rate([r["iou"] for r in rows])})
         if with_arm:
-            arm_rows = run(held, c, plan, {**ABLATIONS[MAIN],
+            arm_rows = run(held, c, plan, {**main_kw,
                                            "robot": "arm"}, "IV-arm", oracle_finals, default_text[c])
             agree = [a["success"] == by_garment[a["garment"]]["success"] for a in arm_rows]
             table4.append({"category": c, "n": len(arm_rows),
@@ -428,7 +458,7 @@ def main(argv=None) -> int:
             # reaches there, so the loop's zero-shot row reads against its own bound.
             _, zs_finals, zrows = run_oracle(zs, c, tag="I-zero-shot-oracle")
             table1.append({"category": c, "set": "zero-shot oracle (heuristic)", **summarize(zrows)})
-            rows = run(zs, c, plan, ABLATIONS[MAIN], "I-zero-shot", zs_finals, default_text[c])
+            rows = run(zs, c, plan, main_kw, "I-zero-shot", zs_finals, default_text[c])
             table1.append({"category": c, "set": "zero-shot (out-of-range shapes)", **summarize(rows),
                            "iou_with_oracle": rate([r["iou"] for r in rows])})
         # Table II: the same garments, the instruction phrased with seen vs unseen
@@ -450,7 +480,7 @@ def main(argv=None) -> int:
                     matched += 1
                     rows.append(by_garment[g.name])
                 else:
-                    rows += run([g], c, list(m.task_ids), ABLATIONS[MAIN],
+                    rows += run([g], c, list(m.task_ids), main_kw,
                                 f"II-{split}", None, text)
             table2.append({"category": c, "phrasing": split, "matched_default_plan": matched,
                            **summarize(rows)})
@@ -464,7 +494,7 @@ def main(argv=None) -> int:
                 print(f"skip {fn}: {e}", file=sys.stderr)
                 continue
             rows = run([g], g.category, list(stages_for(g.category)),
-                       ABLATIONS[MAIN], "I-meshes")
+                       main_kw, "I-meshes")
             table1.append({"category": g.category, "set": f"mesh {fn}", **summarize(rows)})
     episodes.close()
 
@@ -504,7 +534,9 @@ def main(argv=None) -> int:
     text = "# mfjax evaluation\n\n"
     text += (f"Garments per category: {n}; seed {args.seed}; "
              f"{'quick (CPU) run' if args.quick else 'full run'}; "
-             f"loop switches {loop_switches(args)}; {time.time() - t0:.0f} s.\n\n")
+             f"loop switches {loop_switches(args)}"
+             + (f"; --set {main_set} (the main loop)" if main_set else "")
+             + f"; {time.time() - t0:.0f} s.\n\n")
     if table1:
         text += "## Table I: categories\n\n" + md(table1, ["category", "set", "n", "rectangularity",
                                                          "area_ratio", "success", "iou_with_oracle"])

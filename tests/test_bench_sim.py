@@ -41,18 +41,21 @@ def test_profile_run_reads_the_trace_it_wrote(tmp_path):
     assert out["launches"] > 0 and out["device_ms"] > 0
 
 
-def test_bench_fold_loop_overrides_parse_and_refuse_unknown_fields():
-  from experiments.bench_fold import loop_overrides
+def test_loop_overrides_parse_and_refuse_unknown_fields():
+  from mfjax.control.cli import loop_overrides
   from mfjax.control.closed_loop import LoopConfig
   over = loop_overrides(["replan_frames=10", "contact_direction=False", "mode=open_loop",
                          "regrasp_length=0.8"])
   assert over == {"replan_frames": 10, "contact_direction": False, "mode": "open_loop",
                   "regrasp_length": 0.8}
   assert LoopConfig(**{k: v for k, v in over.items() if k != "mode"}).replan_frames == 10
-  with pytest.raises(SystemExit, match="not_a_field"):
+  with pytest.raises(ValueError, match="not_a_field"):
     loop_overrides(["not_a_field=1"])
-  with pytest.raises(SystemExit, match="FIELD=VALUE"):
+  with pytest.raises(ValueError, match="FIELD=VALUE"):
     loop_overrides(["replan_frames"])
+  from experiments import bench_fold
+  with pytest.raises(SystemExit, match="not_a_field"):  # the script's refusal names it
+    bench_fold.main(["--category", "pants", "--set", "not_a_field=1"])
 
 
 def test_bench_sim_refuses_mujoco_comparison_with_one_setting():

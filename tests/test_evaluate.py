@@ -173,6 +173,32 @@ def test_the_main_row_is_the_default_loop_and_stages_are_about_40_frames():
         replans_for(0)
 
 
+def test_set_changes_the_main_loop_and_leaves_the_rows_their_own_fields():
+    """--set FIELD=VALUE: the main loop takes it (replan_frames brings replans_for's plan
+    cap), a Table III row keeps the fields it defines, and a bad or doubled --set is
+    refused by name before any model loads."""
+    from mfjax.control.closed_loop import LoopConfig
+    args = evaluate.parse_args(["--out", "/tmp/unused", "--set", "replan_frames=20",
+                                "--set", "regrasp_length=0.5"])
+    kw, applied = evaluate.row_config(evaluate.MAIN, evaluate.ABLATIONS[evaluate.MAIN], args)
+    assert applied == {"replan_frames": 20, "max_replans": 2, "regrasp_length": 0.5}
+    cfg = LoopConfig(**kw).validate()
+    assert (cfg.replan_frames, cfg.max_replans, cfg.regrasp_length, cfg.mode) == (20, 2, 0.5, "full")
+    five = "Ours-5frames"
+    kw, applied = evaluate.row_config(five, evaluate.ABLATIONS[five], args)
+    assert applied == {"regrasp_length": 0.5}
+    assert (kw["replan_frames"], kw["max_replans"]) == (5, 8)
+    plain = evaluate.parse_args(["--out", "/tmp/unused"])
+    assert evaluate.row_config(five, evaluate.ABLATIONS[five], plain) == (
+        evaluate.ABLATIONS[five], {})
+    with pytest.raises(SystemExit, match="not_a_field"):
+        evaluate.main(["--out", "/tmp/unused", "--set", "not_a_field=1"])
+    with pytest.raises(SystemExit, match="regrasps repeats a flag"):
+        evaluate.main(["--out", "/tmp/unused", "--regrasps", "1", "--set", "regrasps=2"])
+    with pytest.raises(SystemExit, match="replan_frames"):
+        evaluate.main(["--out", "/tmp/unused", "--set", "replan_frames=0"])
+
+
 def test_ablation_rows_select_table_three_in_parts():
     rows = lambda *flag: list(evaluate.ablation_rows(evaluate.parse_args(["--out", "/tmp/unused", *flag])))
     names = list(evaluate.ABLATIONS)

@@ -32,3 +32,25 @@ def grasp_round_switches(args: argparse.Namespace) -> dict:
     if getattr(args, "contact_direction", None) is not None:
         out["contact_direction"] = args.contact_direction == "on"
     return out
+
+
+def loop_overrides(pairs) -> dict:
+    """`--set FIELD=VALUE` pairs as `LoopConfig` keyword arguments (values parsed as Python
+    literals, else kept as strings). Raises ValueError naming a pair that is not
+    FIELD=VALUE or whose FIELD is not one of LoopConfig's."""
+    import ast
+    import dataclasses
+    from mfjax.control.closed_loop import LoopConfig
+    fields = {f.name for f in dataclasses.fields(LoopConfig)}
+    out = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        key = key.strip()
+        if not sep or key not in fields:
+            raise ValueError(f"--set {pair!r}: expected FIELD=VALUE with FIELD one of "
+                             f"LoopConfig's fields {sorted(fields)}")
+        try:
+            out[key] = ast.literal_eval(value.strip())
+        except (ValueError, SyntaxError):
+            out[key] = value.strip()
+    return out
