@@ -336,8 +336,8 @@ def main(argv=None) -> int:
         for name, kw in ablation_rows(args).items():
             kw, applied = row_config(name, kw, args)
             LoopConfig(**kw).validate()
-            label = name if not applied else f"{name} [set {', '.join(f'{k}={v}' for k, v in applied.items())}]"
-            ablations[label] = kw
+            what = ", ".join(f"{k}={v}" for k, v in applied.items())
+            ablations[f"{name} [set {what}]" if applied else name] = kw
     except (TypeError, ValueError) as e:
         raise SystemExit(f"evaluate: {e}")
 
