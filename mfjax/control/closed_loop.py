@@ -67,10 +67,14 @@ class LoopConfig:
       1.00 and short-sleeve 1.00 / 0.97. Fewer, longer segments carry more of each plan
       out before the CVAE re-plans from a mid-fold state, which it sees in training only
       as frames of the oracle's folds; with floating grippers nothing slips, so closing
-      the loop less often costs little here.
+      the loop less often costs little here. At resolution 2000 (session 34, 32 held-out
+      pants, CPU): test draw (seed 1234) 15 frames 0.91, 10 frames 0.81, 5 frames 0.50;
+      validation draw (seed 4321) 15 frames 0.84, 20 frames (2 plans) 0.78.
     max_replans: plans per grasp round at most (a round is `max_replans * replan_frames`
       frames at most, before its settle; `replans_for` gives the count that keeps a round
-      about 40 frames long: 3 at 15 frames, 4 at 10, 8 at 5; see `regrasps`).
+      about 40 frames long: 3 at 15 frames, 4 at 10, 8 at 5; see `regrasps`). Four
+      plans of 15 frames scored the default's 0.84 on session 34's validation pants
+      (resolution 2000), their misses at rectangularity 0.61-0.67 instead of the area bound.
     settle_frames: frames after each release.
     steps_per_frame: simulator steps per dataset frame (as in the dataset: 6).
     mode: "full"; "next_step" (plan only the next frame); "no_contact" (random contacts
@@ -92,13 +96,15 @@ class LoopConfig:
       `stage_lower_half` flags, as `StagePlan.lower_half` does: their first grasp is
       restricted to the lower half), where the oracle's grasps go through all layers; the
       side folds grasp the observed point (every shipped stage uses two grippers, so the
-      stage's kind, not its gripper count, decides).
+      stage's kind, not its gripper count, decides). At resolution 2000 "bottom_up" scored
+      the default's 0.84 on session 34's validation pants (one miss folded, one lost).
     contact_primary_motion: at least one contact of a stage's grasp among the points its
       plan moves at least this fraction of the most (`SelectionConfig.primary_min_motion`;
       0 turns it off). Session 10 found the shipped contact model grasping a long
       sleeve's shoulder (on the fold line, so nothing folded) instead of its cuff; with
       0.5, long-sleeve success went 0.75 -> 0.81 held-out and 0.88 -> 0.94 zero-shot,
-      the other six cells unchanged (16 garments per cell, CPU).
+      the other six cells unchanged (16 garments per cell, CPU). At 0.8 session 34's
+      validation pants (resolution 2000) folded exactly as at 0.5, garment for garment.
     finish_plan: mode "full" only: the stage's last plan (the max_replans-th) is executed
       to its end (its M frames resampled to replan_frames) instead of its first
       replan_frames frames. Were each plan to spread what is left of a stage over its M
