@@ -147,22 +147,28 @@ def loop_switches(args, mode: str = "full") -> dict:
     return out
 
 
-def row_config(name: str, row_kw: dict, args) -> tuple[dict, dict]:
-    """(LoopConfig fields, the --set fields applied) of Table III's row `name` (MAIN: every
-    other table's loop): the row's own fields, the switch flags', then --set's. A field
-    that a row other than MAIN defines itself (its mode, segment length, plan cap) stays
-    the row's. Raises ValueError for a bad --set or one that repeats a switch flag."""
+def loop_sets(args) -> dict:
+    """The --set fields, parsed once: `--set replan_frames=F` brings `replans_for(F)` plans
+    unless max_replans is set too. Raises ValueError for a bad --set or one that repeats
+    a switch flag."""
     from mfjax.control.cli import loop_overrides
     from mfjax.control.closed_loop import replans_for
     sets = loop_overrides(args.set)
-    switches = loop_switches(args, row_kw["mode"])
     twice = sorted(set(sets) & set(loop_switches(args)))
     if twice:
         raise ValueError(f"--set {', '.join(twice)} repeats a flag that sets the same field")
     if "replan_frames" in sets and "max_replans" not in sets:
         sets["max_replans"] = replans_for(int(sets["replan_frames"]))
+    return sets
+
+
+def row_config(name: str, row_kw: dict, args, sets: dict) -> tuple[dict, dict]:
+    """(LoopConfig fields, the `sets` fields applied) of Table III's row `name` (MAIN:
+    every other table's loop): the row's own fields, the switch flags', then `sets`'
+    (`loop_sets`). A field that a row other than MAIN defines itself (its mode, segment
+    length, plan cap) stays the row's."""
     applied = {k: v for k, v in sets.items() if name == MAIN or k not in row_kw}
-    return {**row_kw, **switches, **applied}, applied
+    return {**row_kw, **loop_switches(args, row_kw["mode"]), **applied}, applied
 
 
 def ablation_rows(args) -> dict:
@@ -269,15 +275,17 @@ def pad_rows(a, rows: int):
     return a if a.shape[0] >= rows else np.concatenate([a, np.repeat(a[-1:], rows - a.shape[0], 0)])
 
 
-def stage_table(planner, garments, category, task_ids, oracle, encoder, args, episodes):
+def stage_table(planner, garments, category, task_ids, oracle, encoder, loop_kw, args,
+                episodes):
     """Table V rows of one category (one per stage), and its garment-stage lines in
-    `episodes`: `episode.execute_stages` in batches of args.batch, the oracle's frames
-    (`episode.run_oracle` of a superset of the garments, first rows) as ground truth."""
+    `episodes`: `episode.execute_stages` in batches of args.batch with the main loop's
+    fields `loop_kw` (a `row_config`), the oracle's frames (`episode.run_oracle` of a
+    superset of the garments, first rows) as ground truth."""
     from mfjax.control import episode
     from mfjax.control.closed_loop import LoopConfig
 
     stages = episode.stages_from_tasks(task_ids, encoder)
-    config = LoopConfig(**row_config(MAIN, ABLATIONS[MAIN], args)[0]).validate()
+    config = LoopConfig(**loop_kw).validate()
     per_stage = {t: [] for t in task_ids}
     t0 = time.time()
     for s, chunk, n in batches(garments, args):
@@ -330,11 +338,12 @@ def main(argv=None) -> int:
     # Every loop's fields, checked against LoopConfig's bounds before any model loads.
     # Rows keep their names; one that --set changed says so in Table III.
     try:
-        main_kw, main_set = row_config(MAIN, ABLATIONS[MAIN], args)
+        sets = loop_sets(args)
+        main_kw, main_set = row_config(MAIN, ABLATIONS[MAIN], args, sets)
         LoopConfig(**main_kw).validate()
         ablations = {}
         for name, kw in ablation_rows(args).items():
-            kw, applied = row_config(name, kw, args)
+            kw, applied = row_config(name, kw, args, sets)
             LoopConfig(**kw).validate()
             what = ", ".join(f"{k}={v}" for k, v in applied.items())
             ablations[f"{name} [set {what}]" if applied else name] = kw
@@ -430,7 +439,7 @@ def main(argv=None) -> int:
         table1.append({"category": c, "set": "oracle (heuristic)", **summarize(orows)})
         if with_stages and n_stages > 0:
             table5 += stage_table(planner, held[:n_stages], c, plan, oracle, encoder or text_encoder,
-                                  args, episodes)
+                                  main_kw, args, episodes)
         if args.stages_only:
             continue
         rows = run(held, c, plan, main_kw,

@@ -180,16 +180,17 @@ def test_set_changes_the_main_loop_and_leaves_the_rows_their_own_fields():
     from mfjax.control.closed_loop import LoopConfig
     args = evaluate.parse_args(["--out", "/tmp/unused", "--set", "replan_frames=20",
                                 "--set", "regrasp_length=0.5"])
-    kw, applied = evaluate.row_config(evaluate.MAIN, evaluate.ABLATIONS[evaluate.MAIN], args)
+    sets = evaluate.loop_sets(args)
+    kw, applied = evaluate.row_config(evaluate.MAIN, evaluate.ABLATIONS[evaluate.MAIN], args, sets)
     assert applied == {"replan_frames": 20, "max_replans": 2, "regrasp_length": 0.5}
     cfg = LoopConfig(**kw).validate()
     assert (cfg.replan_frames, cfg.max_replans, cfg.regrasp_length, cfg.mode) == (20, 2, 0.5, "full")
     five = "Ours-5frames"
-    kw, applied = evaluate.row_config(five, evaluate.ABLATIONS[five], args)
+    kw, applied = evaluate.row_config(five, evaluate.ABLATIONS[five], args, sets)
     assert applied == {"regrasp_length": 0.5}
     assert (kw["replan_frames"], kw["max_replans"]) == (5, 8)
     plain = evaluate.parse_args(["--out", "/tmp/unused"])
-    assert evaluate.row_config(five, evaluate.ABLATIONS[five], plain) == (
+    assert evaluate.row_config(five, evaluate.ABLATIONS[five], plain, evaluate.loop_sets(plain)) == (
         evaluate.ABLATIONS[five], {})
     with pytest.raises(SystemExit, match="not_a_field"):
         evaluate.main(["--out", "/tmp/unused", "--set", "not_a_field=1"])

@@ -1,5 +1,6 @@
-"""The closed loop's grasp-round switches on the command line, shared by
-`experiments.fold` and `experiments.evaluate` (defaults stay `LoopConfig`'s)."""
+"""The closed loop's settings on the command line: the grasp-round flags `experiments.fold`
+and `experiments.evaluate` share, and the `--set FIELD=VALUE` parser of
+`experiments.evaluate` and `experiments.bench_fold` (defaults stay `LoopConfig`'s)."""
 
 from __future__ import annotations
 
