@@ -20,7 +20,10 @@ garment per category. `--stages-only` runs the oracle and Table V only.
 `--ablations 1,3` runs only those rows of Table III and `--categories` only some
 categories, so the tables can be made in parts (each a few compilations of the loop);
 `--compile-cache DIR` keeps the compilations for a rerun or another part; `--ablations-only`
-runs Table III's rows alone, beside a `--no-ablations` run of the other tables.
+runs Table III's rows alone, beside a `--no-ablations` run of the other tables, and
+`--zero-shot-only` Table I's zero-shot rows alone, beside a `--no-zero-shot` run.
+`python -m experiments.merge_episodes` makes Tables I and III from the episodes.jsonl of
+such parts (or of runs stopped by a time limit).
 
 Writes DIR/tables.md, DIR/table1.csv, DIR/table2.csv, DIR/table3.csv, DIR/table4.csv,
 DIR/table5.csv, DIR/episodes.jsonl (one line per folded garment, with the area ratio
@@ -58,6 +61,16 @@ ABLATIONS = {
     # one grasp round (a later round would observe and plan again).
     "Ours w/o closed loop": dict(mode="open_loop", replan_frames=15, max_replans=2, regrasps=0),
 }
+
+# Table I's rows: the episodes.jsonl tag of each set -> its name in the table (one order).
+TABLE1_SETS = {
+    "I-oracle": "oracle (heuristic)",
+    "I-held-out": "held-out garments",
+    "I-zero-shot-oracle": "zero-shot oracle (heuristic)",
+    "I-zero-shot": "zero-shot (out-of-range shapes)",
+}
+TABLE1_COLS = ["category", "set", "n", "rectangularity", "area_ratio", "success", "iou_with_oracle"]
+TABLE3_COLS = ["category", "method", "n", "rectangularity", "area_ratio", "success"]
 
 # --grasp-stack's choices -> LoopConfig.grasp_stack
 GRASP_STACK = {"off": False, "all": True, "bottom_up": "bottom_up"}
@@ -119,6 +132,12 @@ def parse_args(argv=None):
     p.add_argument("--no-stages", action="store_true", help="skip Table V")
     p.add_argument("--stages-only", action="store_true",
                    help="only the oracle and Table V (per-stage execution vs ground truth)")
+    p.add_argument("--no-zero-shot", action="store_true",
+                   help="skip Table I's zero-shot rows (beside a --zero-shot-only run)")
+    p.add_argument("--zero-shot-only", action="store_true",
+                   help="only Table I's zero-shot rows (the oracle's and the loop's folds of "
+                        "the out-of-range shapes): the other part of a Table I run split "
+                        "over two processes, beside a --no-zero-shot run")
     p.add_argument("--stage-garments", type=int, default=None,
                    help="garments per category in Table V (default: all held-out; 1 in --quick)")
     p.add_argument("--compile-cache", metavar="DIR",
@@ -244,6 +263,26 @@ def summarize(rows):
             "success": rate([r["success"] for r in rows])}
 
 
+def markdown_table(rows, cols) -> str:
+    """A Markdown table of `rows` (dicts) in columns `cols`; a row's success rate is
+    printed with its category's thresholds (`metrics.SUCCESS_THRESHOLDS`)."""
+    from mfjax import metrics
+    head = "| " + " | ".join(cols) + " |\n|" + "---|" * len(cols) + "\n"
+    body = ""
+    for r in rows:
+        cells = []
+        for c in cols:
+            v = r.get(c, "")
+            if c == "success" and "category" in r:
+                t = metrics.SUCCESS_THRESHOLDS[r["category"]]
+                v = f"{v:.2f} (rect ≥ {t['min_rectangularity']}, area ≤ {t['max_area_ratio']})"
+            elif isinstance(v, float):
+                v = f"{v:.3f}"
+            cells.append(str(v))
+        body += "| " + " | ".join(cells) + " |\n"
+    return head + body
+
+
 def padded(args) -> bool:
     if args.pad_batches == "auto":
         import jax
@@ -326,6 +365,11 @@ def main(argv=None) -> int:
     if args.ablations_only and (args.arm_only or args.stages_only or args.no_ablations):
         raise SystemExit("evaluate: --ablations-only needs Table III rows and excludes "
                          "--arm-only, --stages-only and --no-ablations")
+    if args.zero_shot_only and (args.ablations_only or args.arm_only or args.stages_only
+                                or args.no_zero_shot or args.ablations is not None):
+        raise SystemExit("evaluate: --zero-shot-only runs Table I's zero-shot rows alone and "
+                         "excludes --ablations-only, --arm-only, --stages-only, --ablations "
+                         "and --no-zero-shot")
     from experiments.gen_data import use_compile_cache
     use_compile_cache(args.compile_cache)
     from mfjax import metrics, render
@@ -416,6 +460,19 @@ def main(argv=None) -> int:
                                            "table": tag}) + "\n")
         return oracle, finals_by_name, rows
 
+    def zero_shot_rows(category, plan):
+        zs = zero_shot_garments(args, category, n)
+        if not zs:
+            return
+        # The oracle on the same out-of-range shapes: what the heuristic fold itself
+        # reaches there, so the loop's zero-shot row reads against its own bound.
+        _, zs_finals, zrows = run_oracle(zs, category, tag="I-zero-shot-oracle")
+        table1.append({"category": category, "set": TABLE1_SETS["I-zero-shot-oracle"],
+                       **summarize(zrows)})
+        rows = run(zs, category, plan, main_kw, "I-zero-shot", zs_finals, default_text[category])
+        table1.append({"category": category, "set": TABLE1_SETS["I-zero-shot"],
+                       **summarize(rows), "iou_with_oracle": rate([r["iou"] for r in rows])})
+
     def run_ablations(held, category, plan):
         for name, kw in ablations.items():
             rows = run(held, category, plan, kw, f"III-{name}")
@@ -435,8 +492,11 @@ def main(argv=None) -> int:
         if args.ablations_only:
             run_ablations(held, c, plan)
             continue
-        oracle, oracle_finals, orows = run_oracle(held, c)
-        table1.append({"category": c, "set": "oracle (heuristic)", **summarize(orows)})
+        if args.zero_shot_only:
+            zero_shot_rows(c, plan)
+            continue
+        oracle, oracle_finals, orows = run_oracle(held, c, tag="I-oracle")
+        table1.append({"category": c, "set": TABLE1_SETS["I-oracle"], **summarize(orows)})
         if with_stages and n_stages > 0:
             table5 += stage_table(planner, held[:n_stages], c, plan, oracle, encoder or text_encoder,
                                   main_kw, args, episodes)
@@ -445,7 +505,7 @@ def main(argv=None) -> int:
         rows = run(held, c, plan, main_kw,
                    "I-held-out", oracle_finals, default_text[c])
         by_garment = {r["garment"]: r for r in rows}
-        table1.append({"category": c, "set": "held-out garments", **summarize(rows),
+        table1.append({"category": c, "set": TABLE1_SETS["I-held-out"], **summarize(rows),
                        "iou_with_oracle": rate([r["iou"] for r in rows])})
         if with_arm:
             arm_rows = run(held, c, plan, {**main_kw,
@@ -461,15 +521,8 @@ def main(argv=None) -> int:
                            "grasps_skipped": rate([a["arm_grasps_skipped"] for a in arm_rows])})
         if args.arm_only:
             continue
-        zs = zero_shot_garments(args, c, n)
-        if zs:
-            # The oracle on the same out-of-range shapes: what the heuristic fold itself
-            # reaches there, so the loop's zero-shot row reads against its own bound.
-            _, zs_finals, zrows = run_oracle(zs, c, tag="I-zero-shot-oracle")
-            table1.append({"category": c, "set": "zero-shot oracle (heuristic)", **summarize(zrows)})
-            rows = run(zs, c, plan, main_kw, "I-zero-shot", zs_finals, default_text[c])
-            table1.append({"category": c, "set": "zero-shot (out-of-range shapes)", **summarize(rows),
-                           "iou_with_oracle": rate([r["iou"] for r in rows])})
+        if not args.no_zero_shot:
+            zero_shot_rows(c, plan)
         # Table II: the same garments, the instruction phrased with seen vs unseen
         # templates. The fold is a deterministic function of (garment, seed, matched
         # stages), so a garment whose instruction matches the default stages reuses its
@@ -494,7 +547,7 @@ def main(argv=None) -> int:
             table2.append({"category": c, "phrasing": split, "matched_default_plan": matched,
                            **summarize(rows)})
         run_ablations(held, c, plan)
-    if args.meshes and not args.ablations_only:
+    if args.meshes and not (args.ablations_only or args.no_zero_shot):
         from mfjax.garments import load_garment
         for fn in sorted(os.listdir(args.meshes)):
             try:
@@ -521,24 +574,7 @@ def main(argv=None) -> int:
     write_csv("table3.csv", table3)
     write_csv("table4.csv", table4)
     write_csv("table5.csv", table5)
-    th = metrics.SUCCESS_THRESHOLDS
-
-    def md(rows, cols):
-        head = "| " + " | ".join(cols) + " |\n|" + "---|" * len(cols) + "\n"
-        body = ""
-        for r in rows:
-            cells = []
-            for c in cols:
-                v = r.get(c, "")
-                if c == "success" and "category" in r:
-                    t = th[r["category"]]
-                    v = (f"{v:.2f} (rect ≥ {t['min_rectangularity']}, "
-                         f"area ≤ {t['max_area_ratio']})")
-                elif isinstance(v, float):
-                    v = f"{v:.3f}"
-                cells.append(str(v))
-            body += "| " + " | ".join(cells) + " |\n"
-        return head + body
+    md = markdown_table
 
     text = "# mfjax evaluation\n\n"
     text += (f"Garments per category: {n}; seed {args.seed}; "
@@ -547,16 +583,14 @@ def main(argv=None) -> int:
              + (f"; --set {main_set} (the main loop)" if main_set else "")
              + f"; {time.time() - t0:.0f} s.\n\n")
     if table1:
-        text += "## Table I: categories\n\n" + md(table1, ["category", "set", "n", "rectangularity",
-                                                         "area_ratio", "success", "iou_with_oracle"])
-    if not args.ablations_only:
+        text += "## Table I: categories\n\n" + md(table1, TABLE1_COLS)
+    if not (args.ablations_only or args.zero_shot_only):
         text += "\n## Table II: seen vs unseen instruction phrasings\n\n" + md(
         table2, ["category", "phrasing", "n", "matched_default_plan", "rectangularity",
                  "area_ratio", "success"]) if table2 else (
         "" if args.stages_only or args.arm_only else "\n## Table II: skipped (no sentence encoder)\n")
     if table3:
-        text += "\n## Table III: ablations\n\n" + md(
-            table3, ["category", "method", "n", "rectangularity", "area_ratio", "success"])
+        text += "\n## Table III: ablations\n\n" + md(table3, TABLE3_COLS)
     if table4:
         text += ("\n## Table IV: two xArm6 arms vs floating grippers (same garments)\n\n"
                  "agreement: the fraction of garments whose success is the same with the arms as "

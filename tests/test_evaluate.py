@@ -232,3 +232,47 @@ def test_ablations_only_runs_table_three_alone_and_agrees_with_the_full_run(quic
         assert float(row[key]) == pytest.approx(float(ref[key]), abs=1e-6), key
     with pytest.raises(SystemExit, match="--ablations-only needs"):
         evaluate.main(["--out", out, "--ablations-only", "--no-ablations"])
+
+
+def test_merged_episodes_rebuild_tables_one_and_three(quick_run, tmp_path):
+    # Every Table I and III row of a run is the mean of its episode lines, the held-out
+    # oracle's included, so merge_episodes rebuilds both tables from episodes.jsonl alone.
+    from experiments import merge_episodes
+    _, full = quick_run
+    out = str(tmp_path / "merged")
+    assert merge_episodes.main(["--out", out, full]) == 0
+    for name, key in (("table1.csv", "set"), ("table3.csv", "method")):
+        want = read_csv(os.path.join(full, name))
+        got = read_csv(os.path.join(out, name))
+        assert [(r["category"], r[key]) for r in got] == [(r["category"], r[key]) for r in want]
+        for g, w in zip(got, want):
+            for col in ("n", "rectangularity", "area_ratio", "success", "iou_with_oracle"):
+                if w.get(col):
+                    assert float(g[col]) == pytest.approx(float(w[col]), abs=1e-9), (name, col)
+
+
+def test_zero_shot_only_is_the_full_runs_zero_shot_part(quick_run, tmp_path):
+    _, full = quick_run
+    out = str(tmp_path / "zero_shot")
+    rc = evaluate.main(["--quick", "--out", out, "--categories", CAT, "--garments", "1",
+                        "--resolution", "300", "--zero-shot-only"])
+    assert rc == 0
+    got = read_csv(os.path.join(out, "table1.csv"))
+    want = {r["set"]: r for r in read_csv(os.path.join(full, "table1.csv"))}
+    assert [r["set"] for r in got] == ["zero-shot oracle (heuristic)", "zero-shot (out-of-range shapes)"]
+    for r in got:  # the same garments, seed and loop as the full run's rows
+        for col in ("rectangularity", "area_ratio", "success"):
+            assert float(r[col]) == pytest.approx(float(want[r["set"]][col]), abs=1e-6), col
+    assert not os.path.exists(os.path.join(out, "table3.csv"))
+    text = open(os.path.join(out, "tables.md")).read()
+    assert "Table II" not in text and "Table V" not in text
+    # Its other part: the held-out rows without the zero-shot ones.
+    rest = str(tmp_path / "rest")
+    assert evaluate.main(["--quick", "--out", rest, "--categories", CAT, "--garments", "1",
+                          "--resolution", "300", "--no-zero-shot", "--no-ablations",
+                          "--no-stages"]) == 0
+    assert [r["set"] for r in read_csv(os.path.join(rest, "table1.csv"))] == [
+        "oracle (heuristic)", "held-out garments"]
+    for flags in (["--ablations-only"], ["--no-zero-shot"], ["--ablations", "1"], ["--stages-only"]):
+        with pytest.raises(SystemExit, match="--zero-shot-only runs Table I's zero-shot rows alone"):
+            evaluate.main(["--out", out, "--zero-shot-only", *flags])
