@@ -487,13 +487,13 @@ def main(argv=None) -> int:
     if args.arm_only:
         ablations = {}
     for c in tqdm(cats, desc="categories"):
-        held = held_out_garments(args, c, n)
         plan = list(stages_for(c))
+        if args.zero_shot_only:  # (the held-out garments are not built)
+            zero_shot_rows(c, plan)
+            continue
+        held = held_out_garments(args, c, n)
         if args.ablations_only:
             run_ablations(held, c, plan)
-            continue
-        if args.zero_shot_only:
-            zero_shot_rows(c, plan)
             continue
         oracle, oracle_finals, orows = run_oracle(held, c, tag="I-oracle")
         table1.append({"category": c, "set": TABLE1_SETS["I-oracle"], **summarize(orows)})
