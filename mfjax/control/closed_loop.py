@@ -75,12 +75,18 @@ class LoopConfig:
       about 40 frames long: 3 at 15 frames, 4 at 10, 8 at 5; see `regrasps`). Four
       plans of 15 frames scored the default's 0.84 on session 34's validation pants
       (resolution 2000), their misses at rectangularity 0.61-0.67 instead of the area bound.
-    settle_frames: frames after each release.
+    settle_frames: frames after each release. Session 35 (validation draw, seed 4321, 32
+      held-out pants, resolution 2000, CPU): 12 instead of 6 lowered pants from 0.84 to
+      0.72 (four more shorts lost, none gained).
     steps_per_frame: simulator steps per dataset frame (as in the dataset: 6).
     mode: "full"; "next_step" (plan only the next frame); "no_contact" (random contacts
       among the most-moving points: the paper's w/o MF); "open_loop" (plan once per stage).
-    num_samples: contact-ensemble size.
+    num_samples: contact-ensemble size. 320 instead of 160 folded session 35's validation
+      pants (as for settle_frames) exactly as 160, garment for garment: the selection
+      picks the same contacts from the larger ensemble.
     done_motion: metres; a stage is done when the plan moves no point more than this.
+      0.01 instead of 0.02 scored the default's 0.84 on the same pants (the same five
+      shorts missed; 25 of 32 folds unchanged).
     robot: "floating" (grippers go where they are told) or "arm" (two xArm6 execute them;
       `fold_closed_loop` then needs `arm_setup`).
     observe: "vertices" (fixed mesh vertex ids) or "camera" (a rendered partial cloud;
