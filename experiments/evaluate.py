@@ -283,6 +283,17 @@ def markdown_table(rows, cols) -> str:
     return head + body
 
 
+def write_csv(path: str, rows: list[dict]) -> None:
+    """`rows` (dicts) as a CSV with every key a column (sorted); nothing for no rows."""
+    if not rows:
+        return
+    keys = sorted({k for r in rows for k in r})
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=keys)
+        w.writeheader()
+        w.writerows(rows)
+
+
 def padded(args) -> bool:
     if args.pad_batches == "auto":
         import jax
@@ -560,21 +571,9 @@ def main(argv=None) -> int:
             table1.append({"category": g.category, "set": f"mesh {fn}", **summarize(rows)})
     episodes.close()
 
-    def write_csv(name, rows):
-        if not rows:
-            return
-        keys = sorted({k for r in rows for k in r})
-        with open(os.path.join(args.out, name), "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=keys)
-            w.writeheader()
-            w.writerows(rows)
-
-    write_csv("table1.csv", table1)
-    write_csv("table2.csv", table2)
-    write_csv("table3.csv", table3)
-    write_csv("table4.csv", table4)
-    write_csv("table5.csv", table5)
-    md = markdown_table
+    for name, rows in (("table1.csv", table1), ("table2.csv", table2), ("table3.csv", table3),
+                       ("table4.csv", table4), ("table5.csv", table5)):
+        write_csv(os.path.join(args.out, name), rows)
 
     text = "# mfjax evaluation\n\n"
     text += (f"Garments per category: {n}; seed {args.seed}; "
@@ -583,19 +582,19 @@ def main(argv=None) -> int:
              + (f"; --set {main_set} (the main loop)" if main_set else "")
              + f"; {time.time() - t0:.0f} s.\n\n")
     if table1:
-        text += "## Table I: categories\n\n" + md(table1, TABLE1_COLS)
+        text += "## Table I: categories\n\n" + markdown_table(table1, TABLE1_COLS)
     if not (args.ablations_only or args.zero_shot_only):
-        text += "\n## Table II: seen vs unseen instruction phrasings\n\n" + md(
+        text += "\n## Table II: seen vs unseen instruction phrasings\n\n" + markdown_table(
         table2, ["category", "phrasing", "n", "matched_default_plan", "rectangularity",
                  "area_ratio", "success"]) if table2 else (
         "" if args.stages_only or args.arm_only else "\n## Table II: skipped (no sentence encoder)\n")
     if table3:
-        text += "\n## Table III: ablations\n\n" + md(table3, TABLE3_COLS)
+        text += "\n## Table III: ablations\n\n" + markdown_table(table3, TABLE3_COLS)
     if table4:
         text += ("\n## Table IV: two xArm6 arms vs floating grippers (same garments)\n\n"
                  "agreement: the fraction of garments whose success is the same with the arms as "
                  "with the floating grippers; unreachable waypoints and skipped grasps are per "
-                 "garment (means); success thresholds as in Table I.\n\n" + md(
+                 "garment (means); success thresholds as in Table I.\n\n" + markdown_table(
                      table4, ["category", "n", "success_floating", "success_arm", "agreement",
                               "rectangularity_arm", "area_ratio_arm", "unreachable_waypoints",
                               "grasps_skipped"]))
@@ -609,7 +608,7 @@ def main(argv=None) -> int:
                  "frames until its plan says done, then settles; 46 frames in all) against "
                  "the oracle's frame 20 (settled); L2 = mean per-point distance over the "
                  "2048 observed vertices, Chamfer symmetric; still: the error if nothing "
-                 "moves. plans: plans the loop used (mean).\n\n" + md(
+                 "moves. plans: plans the loop used (mean).\n\n" + markdown_table(
                      table5, ["category", "stage", "n", "plan_l2_frame10", "plan_l2_frame20",
                               "plan_chamfer_final", "exec_l2_frame10", "exec_l2_final",
                               "exec_chamfer_final", "still_l2_frame10", "still_l2_final",

@@ -16,13 +16,12 @@ Writes DIR/tables.md, DIR/table1.csv and DIR/table3.csv, and prints the Markdown
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import os
 import sys
 
 from experiments.evaluate import (CATS, TABLE1_COLS, TABLE1_SETS, TABLE3_COLS,
-                                  markdown_table, rate, summarize)
+                                  markdown_table, rate, summarize, write_csv)
 
 EPISODE_KEYS = ("garment", "category", "table", "rectangularity", "area_ratio", "success")
 # A rerun of a garment agrees with the first run when its scores are within this.
@@ -99,22 +98,15 @@ def merge(runs: list[list[dict]]) -> tuple[list[dict], list[dict], list[str]]:
             rows = list(groups.get((c, tag), {}).values())
             if rows:
                 row = {"category": c, "set": name, **summarize(rows)}
-                if "oracle" not in tag:
-                    row["iou_with_oracle"] = rate([r["iou"] for r in rows if r.get("iou") is not None])
+                ious = [r["iou"] for r in rows if r.get("iou") is not None]
+                if ious:  # the loop's rows beside an oracle (not the oracle's, nor meshes')
+                    row["iou_with_oracle"] = rate(ious)
                 table1.append(row)
         for m in methods:
             rows = list(groups.get((c, f"III-{m}"), {}).values())
             if rows:
                 table3.append({"category": c, "method": m, **summarize(rows)})
     return table1, table3, disagree
-
-
-def write_csv(path: str, rows: list[dict]) -> None:
-    keys = sorted({k for r in rows for k in r})
-    with open(path, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=keys)
-        w.writeheader()
-        w.writerows(rows)
 
 
 def main(argv=None) -> int:

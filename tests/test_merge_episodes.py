@@ -46,6 +46,7 @@ def test_rows_count_each_garment_once_in_evaluates_order(tmp_path, capsys):
         episode("s2", "I-held-out", True, 0.9, 0.35, iou=0.8),
         episode("s0", "I-oracle", True, 0.85, 0.30),
         episode("t0", "I-held-out", True, 0.75, 0.40, category="no-sleeve", iou=0.5),
+        episode("m0", "I-meshes", True, 0.8, 0.35),                # no oracle: no IoU
         episode("s0", "III-Ours-5frames", True, 0.8, 0.30),       # disagrees: first kept
     ])
     out = str(tmp_path / "merged")
@@ -54,7 +55,8 @@ def test_rows_count_each_garment_once_in_evaluates_order(tmp_path, capsys):
     # evaluate's order: categories as CATS, then oracle, held-out, zero-shot oracle, zero-shot.
     assert [(r["category"], r["set"]) for r in t1] == [
         ("no-sleeve", "held-out garments"), ("pants", "oracle (heuristic)"),
-        ("pants", "held-out garments"), ("pants", "zero-shot (out-of-range shapes)")]
+        ("pants", "held-out garments"), ("pants", "zero-shot (out-of-range shapes)"),
+        ("pants", "meshes (--meshes)")]
     held = t1[2]
     assert int(held["n"]) == 3  # s0, s1, s2: s1's rerun counted once
     assert float(held["success"]) == pytest.approx(2 / 3)
@@ -62,6 +64,7 @@ def test_rows_count_each_garment_once_in_evaluates_order(tmp_path, capsys):
     assert float(held["area_ratio"]) == pytest.approx((0.30 + 0.45 + 0.35) / 3)
     assert float(held["iou_with_oracle"]) == pytest.approx((0.6 + 0.4 + 0.8) / 3)
     assert t1[1]["iou_with_oracle"] == ""  # the oracle's own row has none
+    assert t1[4]["iou_with_oracle"] == ""  # nor the meshes' (folded without an oracle)
     (t3,) = read_csv(os.path.join(out, "table3.csv"))
     assert (t3["method"], int(t3["n"]), float(t3["success"])) == ("Ours-5frames", 1, 0.0)
     err = capsys.readouterr().err
