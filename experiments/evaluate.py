@@ -23,7 +23,9 @@ categories, so the tables can be made in parts (each a few compilations of the l
 runs Table III's rows alone, beside a `--no-ablations` run of the other tables, and
 `--zero-shot-only` Table I's zero-shot rows alone, beside a `--no-zero-shot` run.
 `python -m experiments.merge_episodes` makes Tables I and III from the episodes.jsonl of
-such parts (or of runs stopped by a time limit).
+such parts (or of runs stopped by a time limit). On a GPU the pants loop took 3-4 min to
+compile with the fused stretch kernel (the default there); `--stretch-kernel xla` folds
+with the XLA passes instead, which compiled faster in `gen_data` (not yet timed here).
 
 Writes DIR/tables.md, DIR/table1.csv, DIR/table2.csv, DIR/table3.csv, DIR/table4.csv,
 DIR/table5.csv, DIR/episodes.jsonl (one line per folded garment, with the area ratio
@@ -143,6 +145,11 @@ def parse_args(argv=None):
     p.add_argument("--compile-cache", metavar="DIR",
                    help="persistent XLA compilation cache directory: a rerun (or another "
                         "table's run) of the same loops skips their compilation")
+    p.add_argument("--stretch-kernel", choices=("auto", "xla", "pallas"), default="auto",
+                   help="SimParams.stretch_kernel of every fold (loop and oracle): the fused "
+                        "Pallas kernel on GPUs only (auto, the default), always (pallas), or "
+                        "XLA passes (xla: they compile faster on a GPU, where the loop's "
+                        "compilation is minutes of a short call; results agree to rounding)")
     p.add_argument("--embeddings", help=".npz of precomputed text embeddings (machines without "
                    "the MiniLM weights); Table II then needs the real encoder and is skipped "
                    "when it is missing")
@@ -307,6 +314,12 @@ def round_to(args) -> int | None:
     return 256 if padded(args) else None
 
 
+def sim_params(args):
+    """The simulator's parameters of every fold in the run (`--stretch-kernel`)."""
+    from mfjax import sim
+    return sim.SimParams(stretch_kernel=args.stretch_kernel)
+
+
 def batches(garments, args):
     """(start, chunk, number of real garments) in batches of args.batch; with padding the
     last chunk is filled up with its last garment (same shapes, one compiled program; the
@@ -342,7 +355,8 @@ def stage_table(planner, garments, category, task_ids, oracle, encoder, loop_kw,
         part = {**oracle, "stage_frames": [pad_rows(f[s:s + n], len(chunk))
                                            for f in oracle["stage_frames"]]}
         for res in episode.execute_stages(planner, chunk, stages, seed=args.seed + s,
-                                          config=config, oracle=part, round_to=round_to(args)):
+                                          config=config, oracle=part, round_to=round_to(args),
+                                          sim_params=sim_params(args)):
             for b, g in enumerate(chunk[:n]):
                 r = {k: float(v[b]) for k, v in res.metrics.items()}
                 r.update(garment=g.name, category=category, table="V-stage", task_id=res.task_id,
@@ -386,6 +400,7 @@ def main(argv=None) -> int:
     from mfjax import metrics, render
     from mfjax.control import episode
     from mfjax.control.closed_loop import LoopConfig
+    from mfjax.sim import stretch_kernel
     from mfjax.language import (InstructionError, join_steps, match_instruction,
                                 sample_instruction, stages_for)
     from tqdm import tqdm
@@ -431,7 +446,7 @@ def main(argv=None) -> int:
         t_run = time.time()
         for s, chunk, n_real in batches(garments, args):
             out = episode.run_closed_loop(planner, chunk, stages, seed=args.seed + s, config=config,
-                                          round_to=round_to(args))
+                                          sim_params=sim_params(args), round_to=round_to(args))
             for b, g in enumerate(chunk[:n_real]):
                 ref = None if oracle_finals is None else oracle_finals[g.name]
                 r = episode.score(category, g, out["final"][b], ref)
@@ -462,7 +477,8 @@ def main(argv=None) -> int:
     def run_oracle(garments, category, tag=None):
         """The heuristic fold of `garments`: (its run, finals by garment name, score rows);
         with `tag` the rows also go to episodes.jsonl."""
-        oracle = episode.run_oracle(garments, stages_for(category), round_to=round_to(args))
+        oracle = episode.run_oracle(garments, stages_for(category), sim_params(args),
+                                    round_to=round_to(args))
         finals_by_name = {g.name: oracle["final"][b] for b, g in enumerate(garments)}
         rows = [episode.score(category, g, oracle["final"][b]) for b, g in enumerate(garments)]
         if tag is not None:
@@ -580,6 +596,7 @@ def main(argv=None) -> int:
              f"{'quick (CPU) run' if args.quick else 'full run'}; "
              f"loop switches {loop_switches(args)}"
              + (f"; --set {main_set} (the main loop)" if main_set else "")
+             + f"; stretch pass {stretch_kernel.resolved(sim_params(args))}"
              + f"; {time.time() - t0:.0f} s.\n\n")
     if table1:
         text += "## Table I: categories\n\n" + markdown_table(table1, TABLE1_COLS)

@@ -11,6 +11,7 @@ import csv
 import json
 import os
 
+import jax
 import numpy as np
 import pytest
 
@@ -112,6 +113,18 @@ def test_bad_arguments_name_the_problem():
         evaluate.main(["--quick", "--out", "/tmp/unused", "--categories", "socks"])
     with pytest.raises(SystemExit, match="--garments must be >= 1"):
         evaluate.main(["--quick", "--out", "/tmp/unused", "--garments", "0"])
+
+
+def test_stretch_kernel_flag_sets_the_simulators_pass():
+    from mfjax.sim import stretch_kernel
+    passes = lambda *flag: stretch_kernel.resolved(
+        evaluate.sim_params(evaluate.parse_args(["--out", "/tmp/unused", *flag])))
+    assert passes("--stretch-kernel", "xla") == "xla"
+    assert passes("--stretch-kernel", "pallas") == "pallas"
+    # auto: the fused kernel on a GPU only
+    assert passes() == ("pallas" if jax.default_backend() == "gpu" else "xla")
+    with pytest.raises(SystemExit):
+        evaluate.parse_args(["--out", "/tmp/unused", "--stretch-kernel", "triton"])
 
 
 def test_padded_batches_fill_the_last_batch_and_score_only_real_rows():
