@@ -23,9 +23,10 @@ categories, so the tables can be made in parts (each a few compilations of the l
 runs Table III's rows alone, beside a `--no-ablations` run of the other tables, and
 `--zero-shot-only` Table I's zero-shot rows alone, beside a `--no-zero-shot` run.
 `python -m experiments.merge_episodes` makes Tables I and III from the episodes.jsonl of
-such parts (or of runs stopped by a time limit). On a GPU the pants loop took 3-4 min to
-compile with the fused stretch kernel (the default there); `--stretch-kernel xla` folds
-with the XLA passes instead, which compiled faster in `gen_data` (not yet timed here).
+such parts (or of runs stopped by a time limit). On a GPU the oracle's stage rollout
+(`jit_rollout_stage`) took 3-4 min to compile for pants with the fused stretch kernel (the
+default there); `--stretch-kernel xla` folds with the XLA passes instead, with which
+`gen_data` compiles the same rollout in about 2.5 min (not yet timed here).
 
 Writes DIR/tables.md, DIR/table1.csv, DIR/table2.csv, DIR/table3.csv, DIR/table4.csv,
 DIR/table5.csv, DIR/episodes.jsonl (one line per folded garment, with the area ratio
@@ -148,8 +149,8 @@ def parse_args(argv=None):
     p.add_argument("--stretch-kernel", choices=("auto", "xla", "pallas"), default="auto",
                    help="SimParams.stretch_kernel of every fold (loop and oracle): the fused "
                         "Pallas kernel on GPUs only (auto, the default), always (pallas), or "
-                        "XLA passes (xla: they compile faster on a GPU, where the loop's "
-                        "compilation is minutes of a short call; results agree to rounding)")
+                        "XLA passes (xla: they compile faster on a GPU, where compilation "
+                        "is minutes of a short call; results agree to rounding)")
     p.add_argument("--embeddings", help=".npz of precomputed text embeddings (machines without "
                    "the MiniLM weights); Table II then needs the real encoder and is skipped "
                    "when it is missing")
