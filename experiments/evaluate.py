@@ -23,10 +23,12 @@ categories, so the tables can be made in parts (each a few compilations of the l
 runs Table III's rows alone, beside a `--no-ablations` run of the other tables, and
 `--zero-shot-only` Table I's zero-shot rows alone, beside a `--no-zero-shot` run.
 `python -m experiments.merge_episodes` makes Tables I and III from the episodes.jsonl of
-such parts (or of runs stopped by a time limit). On a GPU the oracle's stage rollout
-(`jit_rollout_stage`) took 3-4 min to compile for pants with the fused stretch kernel (the
-default there); `--stretch-kernel xla` folds with the XLA passes instead, with which
-`gen_data` compiles the same rollout in about 2.5 min (not yet timed here).
+such parts (or of runs stopped by a time limit). Every fold uses the XLA stretch passes
+by default (`--stretch-kernel xla`): on a GPU, where an evaluation is bound by compilation,
+the fused Pallas kernel (`auto` or `pallas`) made the oracle's stage rollout
+(`jit_rollout_stage`) take 3-4 min to compile for pants [H100, H200], while with the XLA
+passes a 64-garment pants part with both the oracle and the loop ran in 345 s beside two
+other processes, and the loop alone in 191 s, compilation included [H200, session 37].
 
 Writes DIR/tables.md, DIR/table1.csv, DIR/table2.csv, DIR/table3.csv, DIR/table4.csv,
 DIR/table5.csv, DIR/episodes.jsonl (one line per folded garment, with the area ratio
@@ -146,11 +148,11 @@ def parse_args(argv=None):
     p.add_argument("--compile-cache", metavar="DIR",
                    help="persistent XLA compilation cache directory: a rerun (or another "
                         "table's run) of the same loops skips their compilation")
-    p.add_argument("--stretch-kernel", choices=("auto", "xla", "pallas"), default="auto",
-                   help="SimParams.stretch_kernel of every fold (loop and oracle): the fused "
-                        "Pallas kernel on GPUs only (auto, the default), always (pallas), or "
-                        "XLA passes (xla: they compile faster on a GPU, where compilation "
-                        "is minutes of a short call; results agree to rounding)")
+    p.add_argument("--stretch-kernel", choices=("auto", "xla", "pallas"), default="xla",
+                   help="SimParams.stretch_kernel of every fold (loop and oracle): XLA passes "
+                        "(xla, the default: they compile faster on a GPU, where compilation "
+                        "is most of an evaluation), the fused Pallas kernel on GPUs only "
+                        "(auto) or always (pallas)")
     p.add_argument("--embeddings", help=".npz of precomputed text embeddings (machines without "
                    "the MiniLM weights); Table II then needs the real encoder and is skipped "
                    "when it is missing")

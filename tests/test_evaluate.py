@@ -122,7 +122,8 @@ def test_stretch_kernel_flag_sets_the_simulators_pass():
     assert passes("--stretch-kernel", "xla") == "xla"
     assert passes("--stretch-kernel", "pallas") == "pallas"
     # auto: the fused kernel on a GPU only
-    assert passes() == ("pallas" if jax.default_backend() == "gpu" else "xla")
+    assert passes("--stretch-kernel", "auto") == ("pallas" if jax.default_backend() == "gpu" else "xla")
+    assert passes() == "xla"  # the default: compilation, not the pass, bounds an evaluation
     with pytest.raises(SystemExit):
         evaluate.parse_args(["--out", "/tmp/unused", "--stretch-kernel", "triton"])
 
