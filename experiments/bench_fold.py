@@ -18,6 +18,8 @@ import json
 import statistics
 import time
 
+from mfjax.sim_options import STRETCH_KERNELS, STRETCH_SOLVERS
+
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(prog="python -m experiments.bench_fold", description=__doc__,
@@ -36,9 +38,9 @@ def parse_args(argv=None):
                         "a stage's second round when any of its garments needs one")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="a LoopConfig field, e.g. --set replan_frames=10 (repeatable)")
-    p.add_argument("--stretch-solver", choices=("gauss_seidel", "jacobi"), default=None,
+    p.add_argument("--stretch-solver", choices=STRETCH_SOLVERS, default=None,
                    help="SimParams.stretch_solver (default: SimParams')")
-    p.add_argument("--stretch-kernel", choices=("auto", "xla", "pallas"), default=None,
+    p.add_argument("--stretch-kernel", choices=STRETCH_KERNELS, default=None,
                    help="SimParams.stretch_kernel (default: SimParams', auto)")
     p.add_argument("--compile-cache", metavar="DIR",
                    help="persistent XLA compilation cache directory (reused across runs; "

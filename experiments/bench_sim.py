@@ -32,7 +32,7 @@ import numpy as np
 
 from mfjax import sim
 from mfjax.sim import stretch_kernel
-from mfjax.sim.params import STRETCH_KERNELS, STRETCH_SOLVERS
+from mfjax.sim_options import STRETCH_KERNELS, STRETCH_SOLVERS
 
 
 def _meshes(n_garments: int, use_garments: bool, side: int):

@@ -49,6 +49,7 @@ import time
 import numpy as np
 
 from mfjax.control.cli import add_grasp_round_flags, grasp_round_switches
+from mfjax.sim_options import STRETCH_KERNELS
 
 CATS = ("no-sleeve", "short-sleeve", "long-sleeve", "pants")
 # Table III rows: name -> LoopConfig overrides. MAIN (LoopConfig's default: re-plan every
@@ -148,7 +149,7 @@ def parse_args(argv=None):
     p.add_argument("--compile-cache", metavar="DIR",
                    help="persistent XLA compilation cache directory: a rerun (or another "
                         "table's run) of the same loops skips their compilation")
-    p.add_argument("--stretch-kernel", choices=("auto", "xla", "pallas"), default="xla",
+    p.add_argument("--stretch-kernel", choices=STRETCH_KERNELS, default="xla",
                    help="SimParams.stretch_kernel of every fold (loop and oracle): XLA passes "
                         "(xla, the default: they compile faster on a GPU, where compilation "
                         "is most of an evaluation), the fused Pallas kernel on GPUs only "

@@ -30,6 +30,8 @@ import os
 import sys
 import time
 
+from mfjax.sim_options import STRETCH_KERNELS
+
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(prog="python -m experiments.gen_data", description=__doc__,
@@ -75,7 +77,7 @@ def parse_args(argv=None):
     # each for only a few seconds a shard, so compilation is most of a GPU run, and the
     # fused kernel's is the longer (session 30: no shard in 330 s with it; session 31: the
     # first shard after 148 s with the XLA passes, then 29 trajectories/s).
-    p.add_argument("--stretch-kernel", choices=("auto", "xla", "pallas"), default="xla",
+    p.add_argument("--stretch-kernel", choices=STRETCH_KERNELS, default="xla",
                    help="SimParams.stretch_kernel: the Gauss-Seidel stretch sweeps as XLA "
                         "passes (xla, the default: they compile faster, and compilation is "
                         "most of a generation run), as one fused Pallas kernel (pallas), or "

@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mfjax import sim
+from mfjax.sim_options import STRETCH_SOLVERS
 
 
 def sleeve_fold_controls(garment, fold_frames: int = 60, hold_frames: int = 5,
@@ -71,7 +72,7 @@ def main(argv=None):
   ap.add_argument("--out", default="/tmp/sim_fold.gif")
   ap.add_argument("--resolution", type=int, default=2000)
   ap.add_argument("--seed", type=int, default=0)
-  ap.add_argument("--stretch-solver", default=None, choices=["jacobi", "gauss_seidel"],
+  ap.add_argument("--stretch-solver", default=None, choices=STRETCH_SOLVERS,
                   help="default: SimParams' default")
   args = ap.parse_args(argv)
   from mfjax.garments import sample_garments

@@ -9,8 +9,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 from flax import struct
 
-STRETCH_SOLVERS = ("jacobi", "gauss_seidel")
-STRETCH_KERNELS = ("auto", "xla", "pallas")
+from mfjax.sim_options import STRETCH_KERNELS, STRETCH_SOLVERS
 
 
 @struct.dataclass
