@@ -105,6 +105,23 @@ def test_plan_covers_every_garment_once_per_stage():
         gen.GenConfig(batch=0)
 
 
+def test_collision_capacities_are_rounded_so_shards_share_a_compilation():
+    config = _config()
+    q = gen.COLLISION_QUANTUM
+    for spec in gen.plan_shards(config):
+        model = gen.prepare_shard(config, spec).model
+        assert model.cell_capacity % q == 0 and model.neighbour_capacity % q == 0
+        assert model.cell_capacity >= gen.CELL_CAPACITY
+        assert model.neighbour_capacity >= gen.NEIGHBOUR_CAPACITY
+    # an overflow grows a capacity by half, to at least 1.25 x the measured need, rounded
+    assert gen._grown_capacity(16, 10) == 24
+    assert gen._grown_capacity(20, 10) == 32
+    assert gen._grown_capacity(24, 40) == 56
+    for have, need in ((16, 3), (23, 23), (24, 100)):
+        grown = gen._grown_capacity(have, need)
+        assert grown % q == 0 and grown >= 1.5 * have and grown >= 1.25 * need and grown < 1.5 * have + 1.25 * need + q
+
+
 def test_generation_reports_and_validates(base, capsys):
     path, stdout, _ = base
     lines = _json_lines(stdout)

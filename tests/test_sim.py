@@ -180,6 +180,29 @@ def test_tiny_capacity_sets_overflow_bits():
   assert grown.cell_capacity > 1 and grown.neighbour_capacity > 1
 
 
+def test_larger_collision_capacities_change_no_frame():
+  # gen_data rounds the collision capacities up so shards share a compilation; the extra
+  # slots must be inert. Bit for bit with XLA's default flags (here, and a res-2000 pants
+  # shard with a capacity retry: the same bytes); the suite's fast-compile flags let the
+  # shapes change the rounding of a float (5e-7 m here), hence the tolerance.
+  v, f, _ = sim.two_layer_cloth(8, 8, 0.02, gap=0.004)
+  t = 10
+  pos = np.zeros((t, 2, 3), np.float32)
+  pos[:, 0] = v[0] + np.linspace(0.0, 0.06, t)[:, None] * np.array([1.0, 0.0, 1.0])
+  on = np.zeros((t, 2), bool)
+  on[:, 0] = True
+  run = jax.jit(sim.rollout)
+  frames = []
+  for cell, nbr in ((13, 21), (16, 24), (24, 32)):
+    m = sim.build_model(v, f, sim.SimParams(**FAST), cell_capacity=cell, neighbour_capacity=nbr)
+    s, fr = run(m, sim.init(m), _controls(pos, on))
+    assert not sim.check_overflow(s)
+    frames.append(np.asarray(fr))
+  assert np.abs(frames[0] - frames[0][0]).max() > 1e-3  # the cloth moved
+  for fr in frames[1:]:
+    np.testing.assert_allclose(fr, frames[0], rtol=0, atol=1e-5)
+
+
 def test_batch_equivalence_and_no_recompile():
   meshes = [sim.grid_cloth(5, 4, 0.02, z=0.03), sim.grid_cloth(7, 6, 0.02, z=0.03)]
   model, mask = sim.build_batch(meshes, sim.SimParams(**FAST))

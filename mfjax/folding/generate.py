@@ -49,8 +49,9 @@ PAPER_GARMENTS = {"no-sleeve": 666, "short-sleeve": 121, "long-sleeve": 146, "pa
 CATEGORY_ID_BASE = 100_000
 # Bumped whenever the fold plans or their timing change what the oracle does; part of the
 # config (and so of its hash): a dataset started by an older oracle is not resumed by a
-# newer one. 2: lift ratio 0.55 -> 0.3.
-ORACLE_VERSION = 2
+# newer one. 2: lift ratio 0.55 -> 0.3. 3: collision capacities rounded up to multiples of
+# COLLISION_QUANTUM (the same contacts; a float's rounding may differ with the shapes).
+ORACLE_VERSION = 3
 
 # Simulator capacities every shard is padded to (measured maxima of procedural garments:
 # V <= 1.01 x resolution, edges <= 2.97 V, faces <= 1.97 V, vertex degree <= 12, two-ring
@@ -64,6 +65,20 @@ EXCLUDE_VALENCE = 40
 CELL_CAPACITY = 16
 NEIGHBOUR_CAPACITY = 24
 MAX_CAPACITY_RETRIES = 4
+# Self-collision capacities (measured per shard, and grown by a retry) are rounded up to a
+# multiple of this, so shards of one category share a compiled rollout: unrounded, the
+# pants shards of one set needed cell capacities 20, 22 and 23, and each distinct value
+# (and each retry's) cost a compilation, minutes on a GPU.
+COLLISION_QUANTUM = 8
+
+
+def _round_up(n: int, multiple: int) -> int:
+    return -(-int(n) // multiple) * multiple
+
+
+def _grown_capacity(have: int, need: int) -> int:
+    """A collision capacity after an overflow: x1.5, at least 1.25 x the measured need."""
+    return _round_up(max(math.ceil(have * 1.5), math.ceil(need * 1.25)), COLLISION_QUANTUM)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -233,7 +248,8 @@ def build_shard_models(config: GenConfig, garments, sim_params: sim.SimParams):
 
     Capacities: `base_capacities(config)`, raised to what a garment needs if it needs more;
     collision capacities: at least CELL_CAPACITY / NEIGHBOUR_CAPACITY and the occupancy
-    measured on each rest mesh x 1.25, the max over the shard.
+    measured on each rest mesh x 1.25, the max over the shard, rounded up to a multiple of
+    COLLISION_QUANTUM.
     """
     caps = base_capacities(config)
     for _ in range(2):
@@ -252,8 +268,8 @@ def build_shard_models(config: GenConfig, garments, sim_params: sim.SimParams):
                 caps = {k: max(caps[k], nat[k]) for k in caps}
     else:  # pragma: no cover - the second pass uses capacities >= every garment's needs
         raise AssertionError("unreachable")
-    cell = max(m.cell_capacity for m in singles)
-    nbr = max(m.neighbour_capacity for m in singles)
+    cell = _round_up(max(m.cell_capacity for m in singles), COLLISION_QUANTUM)
+    nbr = _round_up(max(m.neighbour_capacity for m in singles), COLLISION_QUANTUM)
     singles = [_to_numpy(sim.with_capacity(m, cell_capacity=cell, neighbour_capacity=nbr))
                for m in singles]
     return jax.tree.map(lambda *xs: np.stack(xs), *singles)
@@ -406,10 +422,8 @@ class ShardFolder:
                         need_nbr = int(np.max(new_state.max_neighbours))
                         m = models[i]
                         models[i] = sim.with_capacity(
-                            m, cell_capacity=max(math.ceil(m.cell_capacity * 1.5),
-                                                 math.ceil(need_cell * 1.25)),
-                            neighbour_capacity=max(math.ceil(m.neighbour_capacity * 1.5),
-                                                   math.ceil(need_nbr * 1.25)))
+                            m, cell_capacity=_grown_capacity(m.cell_capacity, need_cell),
+                            neighbour_capacity=_grown_capacity(m.neighbour_capacity, need_nbr))
                         outs[i].capacity_retries += 1
                         retry.append(i)
                         continue
