@@ -25,6 +25,7 @@ from mfjax import sim
 from mfjax.dataset import TrajectoryDataset, load_manifest
 from mfjax.folding import generate as gen
 from mfjax.language import all_phrasings
+from mfjax.sim.model import grown_capacity
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ARGS = ["--garments", "no-sleeve=3,pants=1", "--variants", "default", "--resolution", "400",
@@ -114,11 +115,12 @@ def test_collision_capacities_are_rounded_so_shards_share_a_compilation():
         assert model.cell_capacity >= gen.CELL_CAPACITY
         assert model.neighbour_capacity >= gen.NEIGHBOUR_CAPACITY
     # an overflow grows a capacity by half, to at least 1.25 x the measured need, rounded
-    assert gen._grown_capacity(16, 10) == 24
-    assert gen._grown_capacity(20, 10) == 32
-    assert gen._grown_capacity(24, 40) == 56
+    grow = lambda have, need: grown_capacity(have, need, quantum=q)
+    assert grow(16, 10) == 24
+    assert grow(20, 10) == 32
+    assert grow(24, 40) == 56
     for have, need in ((16, 3), (23, 23), (24, 100)):
-        grown = gen._grown_capacity(have, need)
+        grown = grow(have, need)
         assert grown % q == 0 and grown >= 1.5 * have and grown >= 1.25 * need and grown < 1.5 * have + 1.25 * need + q
 
 

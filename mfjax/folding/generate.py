@@ -41,6 +41,7 @@ from mfjax.folding.stages import DEFAULT_SEQUENCE, SEQUENCES, task_id
 from mfjax.garments import procedural
 from mfjax.garments.garment import CATEGORIES
 from mfjax.garments.outline import NUM_PARAMS
+from mfjax.sim.model import COLLISION_QUANTUM, grown_collision_capacities, round_up
 
 NUM_POINTS = 2048
 # MetaFold's 1210 garments in its category proportions (DESIGN.md / issue 4).
@@ -65,20 +66,10 @@ EXCLUDE_VALENCE = 40
 CELL_CAPACITY = 16
 NEIGHBOUR_CAPACITY = 24
 MAX_CAPACITY_RETRIES = 4
-# Self-collision capacities (measured per shard, and grown by a retry) are rounded up to a
-# multiple of this, so shards of one category share a compiled rollout: unrounded, the
-# pants shards of one set needed cell capacities 20, 22 and 23, and each distinct value
-# (and each retry's) cost a compilation, minutes on a GPU.
-COLLISION_QUANTUM = 8
-
-
-def _round_up(n: int, multiple: int) -> int:
-    return -(-int(n) // multiple) * multiple
-
-
-def _grown_capacity(have: int, need: int) -> int:
-    """A collision capacity after an overflow: x1.5, at least 1.25 x the measured need."""
-    return _round_up(max(math.ceil(have * 1.5), math.ceil(need * 1.25)), COLLISION_QUANTUM)
+# Self-collision capacities (measured per shard, and grown by a retry) are rounded up to
+# sim's COLLISION_QUANTUM, so shards of one category share a compiled rollout: unrounded,
+# the pants shards of one set needed cell capacities 20, 22 and 23, and each distinct
+# value (and each retry's) cost a compilation, minutes on a GPU.
 
 
 @dataclasses.dataclass(frozen=True)
@@ -268,8 +259,8 @@ def build_shard_models(config: GenConfig, garments, sim_params: sim.SimParams):
                 caps = {k: max(caps[k], nat[k]) for k in caps}
     else:  # pragma: no cover - the second pass uses capacities >= every garment's needs
         raise AssertionError("unreachable")
-    cell = _round_up(max(m.cell_capacity for m in singles), COLLISION_QUANTUM)
-    nbr = _round_up(max(m.neighbour_capacity for m in singles), COLLISION_QUANTUM)
+    cell = round_up(max(m.cell_capacity for m in singles), COLLISION_QUANTUM)
+    nbr = round_up(max(m.neighbour_capacity for m in singles), COLLISION_QUANTUM)
     singles = [_to_numpy(sim.with_capacity(m, cell_capacity=cell, neighbour_capacity=nbr))
                for m in singles]
     return jax.tree.map(lambda *xs: np.stack(xs), *singles)
@@ -418,12 +409,8 @@ class ShardFolder:
                     before = np.asarray(states[i].error_bits) & sim.OVERFLOW_BITS
                     now = np.asarray(new_state.error_bits) & sim.OVERFLOW_BITS
                     if np.any(now & ~before):
-                        need_cell = int(np.max(new_state.max_cell_occupancy))
-                        need_nbr = int(np.max(new_state.max_neighbours))
-                        m = models[i]
-                        models[i] = sim.with_capacity(
-                            m, cell_capacity=_grown_capacity(m.cell_capacity, need_cell),
-                            neighbour_capacity=_grown_capacity(m.neighbour_capacity, need_nbr))
+                        models[i] = grown_collision_capacities(models[i], new_state,
+                                                               quantum=COLLISION_QUANTUM)
                         outs[i].capacity_retries += 1
                         retry.append(i)
                         continue

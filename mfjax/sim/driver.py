@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mfjax.sim.model import with_capacity
+from mfjax.sim.model import grown_collision_capacities
 from mfjax.sim.state import OVERFLOW_BITS, init
 from mfjax.sim.step import rollout
 
@@ -76,14 +76,7 @@ def rollout_with_retry(model, state, controls, *, chunk_steps: int = 20, record_
         raise RuntimeError(f"rollout_with_retry: collision buffers still overflow after "
                            f"{max_retries} reallocations (cell {model.cell_capacity}, "
                            f"neighbours {model.neighbour_capacity})")
-      need_cell = int(np.max(np.asarray(new_state.max_cell_occupancy)))
-      need_nbr = int(np.max(np.asarray(new_state.max_neighbours)))
-      model = with_capacity(
-          model,
-          cell_capacity=max(int(np.ceil(model.cell_capacity * growth)),
-                            int(np.ceil(need_cell * 1.25))),
-          neighbour_capacity=max(int(np.ceil(model.neighbour_capacity * growth)),
-                                 int(np.ceil(need_nbr * 1.25))))
+      model = grown_collision_capacities(model, new_state, growth)
     state = new_state
     frames.append(fr)
     start = stop

@@ -326,8 +326,32 @@ def _mesh_of(item):
   return np.asarray(vertices), np.asarray(faces)
 
 
-def _round_up(n: int, multiple: int) -> int:
+# Self-collision capacities of padded batches (`build_batch(round_to=...)`) and of
+# gen_data's shards are rounded up to a multiple of this, so garments of similar size
+# share one compiled program.
+COLLISION_QUANTUM = 8
+
+
+def round_up(n: int, multiple: int) -> int:
+  """The least multiple of `multiple` >= n."""
   return -(-int(n) // multiple) * multiple
+
+
+def grown_capacity(have: int, need: int, growth: float = 1.5, quantum: int = 1) -> int:
+  """A self-collision capacity after an overflow: `have` x `growth`, at least 1.25 x the
+  measured `need`, rounded up to a multiple of `quantum`."""
+  return round_up(max(int(np.ceil(have * growth)), int(np.ceil(need * 1.25))), quantum)
+
+
+def grown_collision_capacities(model: ClothModel, state, growth: float = 1.5,
+                               quantum: int = 1) -> ClothModel:
+  """The model with both self-collision capacities grown (`grown_capacity`) to what
+  `state` (one cloth or a batch) measured when it overflowed."""
+  need_cell = int(np.max(np.asarray(state.max_cell_occupancy)))
+  need_nbr = int(np.max(np.asarray(state.max_neighbours)))
+  return with_capacity(
+      model, cell_capacity=grown_capacity(model.cell_capacity, need_cell, growth, quantum),
+      neighbour_capacity=grown_capacity(model.neighbour_capacity, need_nbr, growth, quantum))
 
 
 def build_batch(meshes: Sequence, params: SimParams | None = None, *,
@@ -364,9 +388,9 @@ def build_batch(meshes: Sequence, params: SimParams | None = None, *,
     if int(round_to) < 1:
       raise ValueError(f"build_batch: round_to must be >= 1, got {round_to}")
     for k in ("vertex_capacity", "edge_capacity", "face_capacity"):
-      caps[k] = _round_up(caps[k], int(round_to))
+      caps[k] = round_up(caps[k], int(round_to))
     for k in ("cell_capacity", "neighbour_capacity"):
-      caps[k] = _round_up(caps[k], 8)
+      caps[k] = round_up(caps[k], COLLISION_QUANTUM)
   caps.update({k: v for k, v in capacities.items() if v is not None})
   padded = [_assemble(t, params, **caps) for t in topos]
   model = jax.tree.map(jnp.asarray, stack_models(padded, xp=np))
