@@ -212,6 +212,7 @@ def main(argv=None) -> int:
               "trajectories_made": summary["made"], **summary["stats"],
               "seconds": round(summary["seconds"], 1),
               "timings_s": {k: round(v, 1) for k, v in summary["timings"].items()},
+              "collision_capacities": summary["collision_capacities"],
               "trajectories_per_s": round(summary["made"] / max(summary["seconds"], 1e-9), 3)}
     print(json.dumps(report), flush=True)
     if args.max_shards is not None:

@@ -131,6 +131,17 @@ def test_generation_reports_and_validates(base, capsys):
     assert lines[0]["stretch_kernel"] == "xla"  # the default
     made = lines[1]
     assert made["trajectories_made"] + made["dropped_nonfinite"] == 5
+    # The self-collision capacities each shard started and ended with (a larger final pair
+    # is a shard redone with grown buffers: a compilation of its own).
+    caps = made["collision_capacities"]
+    assert [(c["shard"], c["category"]) for c in caps] == [
+        (0, "no-sleeve"), (1, "no-sleeve"), (2, "pants")]
+    q = gen.COLLISION_QUANTUM
+    for c in caps:
+        assert all(v % q == 0 for v in c["initial"] + c["final"]), c
+        assert c["initial"][0] >= gen.CELL_CAPACITY and c["initial"][1] >= gen.NEIGHBOUR_CAPACITY
+        assert c["final"][0] >= c["initial"][0] and c["final"][1] >= c["initial"][1], c
+    assert (made["retries"] > 0) == any(c["final"] != c["initial"] for c in caps)
     final = lines[-1]
     assert final["num_records"] == made["trajectories_made"]
     assert set(final["success_per_category"]) <= {"no-sleeve", "pants"}

@@ -230,6 +230,10 @@ def _natural_capacities(model: sim.ClothModel) -> dict[str, int]:
                 exclude_valence=model.exclude_nbr.shape[1])
 
 
+def _collision_capacities(model: sim.ClothModel) -> tuple[int, int]:
+    return (int(model.cell_capacity), int(model.neighbour_capacity))
+
+
 def _to_numpy(tree):
     return jax.tree.map(np.asarray, tree)
 
@@ -327,12 +331,15 @@ class ShardOutput:
     final[q]: float32 [b, V_cap, 3] positions after sequence q.
     error_bits[q]: int32 [b] simulator error bits after sequence q.
     capacity_retries: how many times a stage was redone with larger collision buffers.
+    collision_capacities: {"initial": (cell, neighbour), "final": (cell, neighbour)}, the
+      self-collision capacities the shard started with and ended with (after any retries).
     """
 
     stages: list
     final: list
     error_bits: list
     capacity_retries: int = 0
+    collision_capacities: dict = dataclasses.field(default_factory=dict)
 
 
 class ShardFolder:
@@ -379,8 +386,9 @@ class ShardFolder:
 
     def _fold_wave(self, wave: list[PreparedShard]) -> list[ShardOutput]:
         models = [p.model for p in wave]
-        outs = [ShardOutput(stages=[[] for _ in p.spec.sequences], final=[], error_bits=[])
-                for p in wave]
+        outs = [ShardOutput(stages=[[] for _ in p.spec.sequences], final=[], error_bits=[],
+                            collision_capacities={"initial": _collision_capacities(m)})
+                for p, m in zip(wave, models)]
         # Each shard walks its own list of (sequence, stage) steps; step t of every shard is
         # run together (stacked, one shard per device) when their models are compatible.
         steps = [[(q, s, side) for q, seq in enumerate(p.spec.sequences)
@@ -422,6 +430,8 @@ class ShardFolder:
                 raise RuntimeError(
                     f"collision buffers of shards {[wave[i].spec.index for i in pending]} still "
                     f"overflow after {MAX_CAPACITY_RETRIES} reallocations")
+        for out, m in zip(outs, models):
+            out.collision_capacities["final"] = _collision_capacities(m)
         return outs
 
     def _run_rollouts(self, pending, models, states, inputs):
@@ -571,6 +581,7 @@ def _finish_job(config: GenConfig, root: str, prep: PreparedShard, out: ShardOut
     writer = ShardWriter(root, config.to_json(), SplitRule(modulus=int(config.test_every)))
     writer.write(prep.spec.index, records)
     stats["retries"] = out.capacity_retries
+    stats["collision_capacities"] = dict(out.collision_capacities)
     return prep.spec.index, stats
 
 
@@ -665,7 +676,9 @@ def generate_dataset(config: GenConfig, root: str, *, sim_params: sim.SimParams 
     Returns a summary dict: shards (this process's), to_do, made (records written now),
     stats (success / unstable / dropped counts of the shards made now), timings (seconds
     waiting for host preparation, folding on the devices, waiting for host finishing),
-    seconds.
+    collision_capacities (per shard made now: shard, category, the initial and final
+    [cell, neighbour] self-collision capacities; a shard whose final ones are larger was
+    redone with grown buffers, which costs a compilation), seconds.
     """
     import time
 
@@ -685,6 +698,8 @@ def generate_dataset(config: GenConfig, root: str, *, sim_params: sim.SimParams 
     done_before = sum(s.num_records for s in mine) - sum(s.num_records for s in todo)
     stats = {"records": 0, "success": 0, "unstable": 0, "dropped_nonfinite": 0, "retries": 0}
     timings = {"prepare_wait_s": 0.0, "fold_s": 0.0, "finish_wait_s": 0.0}
+    capacities = []  # per shard made: the self-collision capacities it started and ended with
+    categories = {s.index: s.category for s in todo}
     bar = None
     if progress:
         desc = f"gen[{process_index}/{process_count}]" if process_count > 1 else "gen"
@@ -714,9 +729,11 @@ def generate_dataset(config: GenConfig, root: str, *, sim_params: sim.SimParams 
 
         def collect(block: bool):
             while finish_jobs and (block or finish_jobs[0].ready()):
-                _, st = finish_jobs.pop(0).get()
+                index, st = finish_jobs.pop(0).get()
                 for k in stats:
                     stats[k] += st.get(k, 0)
+                capacities.append({"shard": index, "category": categories[index],
+                                   **{k: list(v) for k, v in st["collision_capacities"].items()}})
                 if bar is not None:
                     bar.update(st["records"] + st["dropped_nonfinite"])
                     made = stats["records"]
@@ -747,7 +764,8 @@ def generate_dataset(config: GenConfig, root: str, *, sim_params: sim.SimParams 
         if bar is not None:
             bar.close()
     return {"shards": len(mine), "to_do": len(todo), "made": stats["records"], "stats": stats,
-            "timings": timings, "seconds": time.time() - t0}
+            "timings": timings, "collision_capacities": sorted(capacities, key=lambda c: c["shard"]),
+            "seconds": time.time() - t0}
 
 
 def missing_shards(config: GenConfig, root: str) -> list[int]:
