@@ -66,10 +66,6 @@ EXCLUDE_VALENCE = 40
 CELL_CAPACITY = 16
 NEIGHBOUR_CAPACITY = 24
 MAX_CAPACITY_RETRIES = 4
-# Self-collision capacities (measured per shard, and grown by a retry) are rounded up to
-# sim's COLLISION_QUANTUM, so shards of one category share a compiled rollout: unrounded,
-# the pants shards of one set needed cell capacities 20, 22 and 23, and each distinct
-# value (and each retry's) cost a compilation, minutes on a GPU.
 
 
 @dataclasses.dataclass(frozen=True)
@@ -263,6 +259,9 @@ def build_shard_models(config: GenConfig, garments, sim_params: sim.SimParams):
                 caps = {k: max(caps[k], nat[k]) for k in caps}
     else:  # pragma: no cover - the second pass uses capacities >= every garment's needs
         raise AssertionError("unreachable")
+    # Rounded (as a retry's growth is), so shards of one category share a compiled rollout:
+    # unrounded, the pants shards of one set needed cell capacities 20, 22 and 23, and each
+    # distinct value cost a compilation, minutes on a GPU.
     cell = round_up(max(m.cell_capacity for m in singles), COLLISION_QUANTUM)
     nbr = round_up(max(m.neighbour_capacity for m in singles), COLLISION_QUANTUM)
     singles = [_to_numpy(sim.with_capacity(m, cell_capacity=cell, neighbour_capacity=nbr))
@@ -699,7 +698,6 @@ def generate_dataset(config: GenConfig, root: str, *, sim_params: sim.SimParams 
     stats = {"records": 0, "success": 0, "unstable": 0, "dropped_nonfinite": 0, "retries": 0}
     timings = {"prepare_wait_s": 0.0, "fold_s": 0.0, "finish_wait_s": 0.0}
     capacities = []  # per shard made: the self-collision capacities it started and ended with
-    categories = {s.index: s.category for s in todo}
     bar = None
     if progress:
         desc = f"gen[{process_index}/{process_count}]" if process_count > 1 else "gen"
@@ -732,7 +730,7 @@ def generate_dataset(config: GenConfig, root: str, *, sim_params: sim.SimParams 
                 index, st = finish_jobs.pop(0).get()
                 for k in stats:
                     stats[k] += st.get(k, 0)
-                capacities.append({"shard": index, "category": categories[index],
+                capacities.append({"shard": index, "category": shards[index].category,
                                    **{k: list(v) for k, v in st["collision_capacities"].items()}})
                 if bar is not None:
                     bar.update(st["records"] + st["dropped_nonfinite"])
