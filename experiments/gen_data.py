@@ -43,6 +43,9 @@ def parse_args(argv=None):
     p.add_argument("--garments", default=None, metavar="CAT=N,...",
                    help="garments per category, e.g. 'no-sleeve=3,pants=1' (overrides "
                         "--garments-per-category and --categories)")
+    p.add_argument("--subtype-weights", action="append", default=None, metavar="CAT:SUB=W,...",
+                   help="replace a category's subtype mix, e.g. 'pants:shorts=4,trousers=1' "
+                        "(subtypes left out weigh 0; repeat for other categories)")
     p.add_argument("--categories", default="no-sleeve,short-sleeve,long-sleeve,pants")
     p.add_argument("--resolution", type=int, default=2000, help="target vertices per garment")
     p.add_argument("--batch", type=int, default=16,
@@ -117,6 +120,29 @@ def parse_garments(args) -> dict:
     return out
 
 
+def parse_subtype_weights(items) -> dict:
+    """{category: {subtype: weight}} from --subtype-weights 'CAT:SUB=W,SUB=W' (repeatable)."""
+    out = {}
+    for item in items or ():
+        cat, sep, rest = item.partition(":")
+        if not sep or not rest.strip():
+            raise ValueError(f"--subtype-weights: expected CATEGORY:SUBTYPE=W,..., got {item!r}")
+        weights = {}
+        for pair in rest.split(","):
+            st, eq, w = pair.strip().partition("=")
+            try:
+                weights[st.strip()] = float(w)
+            except ValueError:
+                eq = ""
+            if not eq:
+                raise ValueError(f"--subtype-weights: expected SUBTYPE=W, got {pair.strip()!r} "
+                                 f"in {item!r}")
+        if cat.strip() in out:
+            raise ValueError(f"--subtype-weights: category {cat.strip()!r} given twice")
+        out[cat.strip()] = weights
+    return out
+
+
 def validate(path: str) -> int:
     from mfjax.dataset import load_manifest, validate_dataset
     problems = validate_dataset(path)
@@ -175,6 +201,7 @@ def main(argv=None) -> int:
 
     try:
         garments = parse_garments(args)
+        subtype_weights = parse_subtype_weights(args.subtype_weights)
     except ValueError as e:
         print(f"gen_data: {e}", file=sys.stderr)
         return 2
@@ -182,7 +209,8 @@ def main(argv=None) -> int:
         config = gen.GenConfig(garments=garments, resolution=args.resolution, batch=args.batch,
                                variants=args.variants, seed=args.seed, test_every=args.test_every,
                                frames=args.frames, steps_per_frame=args.steps_per_frame,
-                               num_points=args.num_points, full_res=args.full_res)
+                               num_points=args.num_points, full_res=args.full_res,
+                               subtype_weights=subtype_weights)
     except ValueError as e:
         print(f"gen_data: {e}", file=sys.stderr)
         return 2

@@ -222,6 +222,26 @@ def test_same_seed_same_garments_and_key_types():
         build_garment("pants", np.zeros(3))
 
 
+def test_subtype_weights_set_the_mix_and_default_to_the_category_mix():
+    # No weights: the category's own mix, the same vectors as before the option existed.
+    np.testing.assert_array_equal(sample_params(5, "pants", 6, None), sample_params(5, "pants", 6))
+    n = 400
+    mixed = sample_params(11, "pants", n)[:, 0]
+    heavy = sample_params(11, "pants", n, {"shorts": 4, "trousers": 1})[:, 0]
+    only = sample_params(11, "pants", 50, {"shorts": 1})[:, 0]
+    shorts = outline_lib.SUBTYPES["pants"].index("shorts")
+    p_mix = outline_lib.SUBTYPE_PROBS["pants"][shorts]
+    # binomial: 5 standard deviations either side of the expected share
+    for frac, p in ((np.mean(mixed == shorts), p_mix), (np.mean(heavy == shorts), 0.8)):
+        assert abs(frac - p) < 5 * np.sqrt(p * (1 - p) / n), (frac, p)
+    assert np.all(only == shorts)
+    assert outline_lib.subtype_probabilities("pants", {"trousers": 3, "shorts": 1}) == (0.25, 0.75)
+    for bad, msg in (({"skirt": 1}, "unknown pants subtype"), ({"shorts": -1}, ">= 0"),
+                     ({"shorts": 0}, "not all 0"), ({"shorts": float("nan")}, "finite")):
+        with pytest.raises(ValueError, match=msg):
+            sample_params(0, "pants", 1, bad)
+
+
 def _outline_signature(category, vec, n=96):
     poly = outline_lib.build_outline(category, vec).polygon()
     closed = np.concatenate([poly, poly[:1]])

@@ -333,8 +333,27 @@ def test_full_resolution_vertices(base, tmp_path, cache_dir, capsys):
     np.testing.assert_array_equal(bp["grasp_paths"][order], r["grasp_paths"][[s0, s1]])
 
 
+def test_subtype_weights_enter_the_config_only_when_given():
+    plain = _config()
+    assert "subtype_weights" not in plain.to_json()  # older sets keep their config hash
+    weighted = gen.GenConfig(**{**plain.__dict__, "subtype_weights": {"pants": {"shorts": 1}}})
+    assert weighted.to_json()["subtype_weights"] == {"pants": {"shorts": 1.0}}
+    shorts = 0  # SUBTYPES["pants"] = ("shorts", "trousers")
+    big = gen.GenConfig(garments={"pants": 40}, subtype_weights={"pants": {"shorts": 1}})
+    assert np.all(gen.garment_params(big, "pants")[:, 0] == shorts)
+    assert gen.garment_params(gen.GenConfig(garments={"pants": 40}), "pants")[:, 0].any()
+    assert gen_data.parse_subtype_weights(["pants:shorts=4,trousers=1"]) == {
+        "pants": {"shorts": 4.0, "trousers": 1.0}}
+    with pytest.raises(ValueError, match="unknown pants subtype"):
+        gen.GenConfig(subtype_weights={"pants": {"skirt": 1}})
+    with pytest.raises(ValueError, match="unknown category"):
+        gen.GenConfig(subtype_weights={"socks": {"x": 1}})
+
+
 def test_bad_arguments_exit_2(capsys):
     assert gen_data.main(["--out", "/tmp/x", "--categories", "socks"]) == 2
+    for bad in ("pants", "pants:shorts", "pants:shorts=many", "pants:skirt=1"):
+        assert gen_data.main(["--out", "/tmp/x", "--subtype-weights", bad]) == 2, bad
     assert gen_data.main(["--out", "/tmp/x", "--garments", "pants:3"]) == 2
     assert gen_data.main([]) == 2
     with pytest.raises(SystemExit) as e:  # argparse's choices

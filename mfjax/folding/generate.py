@@ -40,7 +40,7 @@ from mfjax.folding.program import GRASP_CAPACITY, SEPARATE_ITERATIONS, batched_p
 from mfjax.folding.stages import DEFAULT_SEQUENCE, SEQUENCES, task_id
 from mfjax.garments import procedural
 from mfjax.garments.garment import CATEGORIES
-from mfjax.garments.outline import NUM_PARAMS
+from mfjax.garments.outline import NUM_PARAMS, subtype_probabilities
 from mfjax.sim.model import COLLISION_QUANTUM, grown_collision_capacities, round_up
 
 NUM_POINTS = 2048
@@ -82,6 +82,9 @@ class GenConfig:
     frames, steps_per_frame: FoldTiming of every stage (frames + 1 recorded per stage).
     full_res: also record every mesh vertex per frame (`full_trajectory` [F + 1, V, 3],
       padded with zeros to V = `full_res_capacity(config)`, and `num_vertices`).
+    subtype_weights: category -> {subtype: weight}, replacing that category's subtype mix
+      (e.g. {"pants": {"shorts": 4, "trousers": 1}} for a set weighted to shorts); other
+      categories keep theirs. Saved (and hashed) only when given.
     """
 
     garments: dict[str, int] = dataclasses.field(default_factory=lambda: dict(PAPER_GARMENTS))
@@ -94,8 +97,13 @@ class GenConfig:
     frames: int = 20
     steps_per_frame: int = 6
     full_res: bool = False
+    subtype_weights: dict[str, dict[str, float]] = dataclasses.field(default_factory=dict)
 
     def __post_init__(self):
+        for c, w in self.subtype_weights.items():
+            if c not in CATEGORIES:
+                raise ValueError(f"unknown category {c!r} in subtype_weights; expected {CATEGORIES}")
+            subtype_probabilities(c, w)  # raises on unknown subtypes or bad weights
         for c, n in self.garments.items():
             if c not in CATEGORIES:
                 raise ValueError(f"unknown category {c!r} in garments; expected {CATEGORIES}")
@@ -128,6 +136,11 @@ class GenConfig:
         d["garments"] = {c: int(self.garments.get(c, 0)) for c in CATEGORIES}
         if not self.full_res:  # absent unless on
             del d["full_res"]
+        if self.subtype_weights:  # absent unless given, so older sets keep their hash
+            d["subtype_weights"] = {c: {st: float(x) for st, x in sorted(w.items())}
+                                    for c, w in sorted(self.subtype_weights.items())}
+        else:
+            del d["subtype_weights"]
         d["oracle_version"] = ORACLE_VERSION
         return d
 
@@ -180,7 +193,8 @@ def _rng(config: GenConfig, *parts) -> np.random.Generator:
 
 def garment_params(config: GenConfig, category: str) -> np.ndarray:
     """float32 [garments[category], NUM_PARAMS]: every garment's parameter vector."""
-    return procedural.sample_params(int(config.seed), category, int(config.garments.get(category, 0)))
+    return procedural.sample_params(int(config.seed), category, int(config.garments.get(category, 0)),
+                                    config.subtype_weights.get(category))
 
 
 def build_shard_garments(config: GenConfig, spec: ShardSpec, params: np.ndarray | None = None):

@@ -162,19 +162,38 @@ class Outline:
         return 0.5 * float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
 
 
-def sample_params(rng: np.random.Generator, category: str, n: int) -> np.ndarray:
+def subtype_probabilities(category: str, weights: dict[str, float] | None = None) -> tuple:
+    """The probability of each of `SUBTYPES[category]`: `SUBTYPE_PROBS` unless `weights`
+    (subtype name -> weight >= 0; subtypes left out weigh 0) is given, normalised."""
+    if category not in SUBTYPES:
+        raise ValueError(f"unknown garment category {category!r}; expected one of {tuple(SUBTYPES)}")
+    if weights is None:
+        return tuple(SUBTYPE_PROBS[category])
+    subtypes = SUBTYPES[category]
+    unknown = sorted(set(weights) - set(subtypes))
+    if unknown:
+        raise ValueError(f"unknown {category} subtype(s) {unknown}; expected some of {subtypes}")
+    w = np.array([float(weights.get(st, 0.0)) for st in subtypes])
+    if not np.all(np.isfinite(w)) or np.any(w < 0) or w.sum() <= 0:
+        raise ValueError(f"{category} subtype weights must be finite, >= 0 and not all 0; "
+                         f"got {dict(weights)}")
+    return tuple(float(x) for x in w / w.sum())
+
+
+def sample_params(rng: np.random.Generator, category: str, n: int,
+                  subtype_weights: dict[str, float] | None = None) -> np.ndarray:
     """Samples `n` valid parameter vectors of `category`, float64 [n, NUM_PARAMS].
 
     Rejection sampling: a draw whose outline fails `check_outline` is redrawn, so every
-    returned vector builds a simple (non-self-intersecting) outline.
+    returned vector builds a simple (non-self-intersecting) outline. `subtype_weights`
+    (see `subtype_probabilities`) replaces the category's subtype mix.
     """
-    if category not in SUBTYPES:
-        raise ValueError(f"unknown garment category {category!r}; expected one of {tuple(SUBTYPES)}")
+    probs = subtype_probabilities(category, subtype_weights)
     out = np.zeros((n, NUM_PARAMS))
     subtypes = SUBTYPES[category]
     for i in range(n):
         for _attempt in range(100):
-            st = int(rng.choice(len(subtypes), p=SUBTYPE_PROBS[category]))
+            st = int(rng.choice(len(subtypes), p=probs))
             ranges = _RANGES[subtypes[st]]
             vec = np.zeros(NUM_PARAMS)
             vec[0] = st

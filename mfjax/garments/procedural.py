@@ -72,16 +72,19 @@ def _check_category(category: str) -> None:
         raise ValueError(f"unknown garment category {category!r}; expected one of {CATEGORIES}")
 
 
-def sample_params(key, category: str, n: int) -> np.ndarray:
+def sample_params(key, category: str, n: int,
+                  subtype_weights: dict[str, float] | None = None) -> np.ndarray:
     """`n` parameter vectors of `category`, float32 [n, NUM_PARAMS] (`PARAM_NAMES` order).
 
-    Same key => same vectors; the first k of n are the vectors `n = k` would give.
+    Same key (and `subtype_weights`, which replace the category's subtype mix, e.g.
+    {"shorts": 4, "trousers": 1}) => same vectors; the first k of n are the vectors
+    `n = k` would give.
     """
     _check_category(category)
     if n < 0:
         raise ValueError(f"n must be >= 0, got {n}")
     rng = make_rng(key, salt=CATEGORIES.index(category))
-    vec = outline_lib.sample_params(rng, category, n)
+    vec = outline_lib.sample_params(rng, category, n, subtype_weights)
     if category in ("short-sleeve", "long-sleeve"):
         for v in vec:  # armhole depth is derived from the sleeve geometry: record it
             kp = outline_lib.build_outline(category, v).keypoints
