@@ -2,6 +2,7 @@
 
   python -m experiments.gen_data --out DIR [--garments-per-category N] [--seed S] [--batch B]
                                  [--resolution R] [--workers W] [--full-res]
+                                 [--garments CAT=N,...] [--subtype-weights CAT:SUB=W,...]
   python -m experiments.gen_data --validate DIR
 
 Default: MetaFold's 1210 garments in its proportions (666 no-sleeve, 121 short-sleeve,
