@@ -112,8 +112,17 @@ def test_collision_capacities_are_rounded_so_shards_share_a_compilation():
     for spec in gen.plan_shards(config):
         model = gen.prepare_shard(config, spec).model
         assert model.cell_capacity % q == 0 and model.neighbour_capacity % q == 0
-        assert model.cell_capacity >= gen.CELL_CAPACITY
-        assert model.neighbour_capacity >= gen.NEIGHBOUR_CAPACITY
+        floors = gen.collision_floors(spec.category, config.resolution)
+        assert model.cell_capacity >= floors[0] and model.neighbour_capacity >= floors[1]
+    # the folded capacities, scaled with the vertex density, never below the global floors
+    for category, (cell, nbr) in gen.FOLDED_COLLISION_CAPACITIES.items():
+        assert gen.collision_floors(category, gen.FOLDED_CAPACITY_RESOLUTION) == (
+            max(cell, gen.CELL_CAPACITY), max(nbr, gen.NEIGHBOUR_CAPACITY))
+        assert gen.collision_floors(category, 2 * gen.FOLDED_CAPACITY_RESOLUTION) == (
+            max(2 * cell, gen.CELL_CAPACITY), max(2 * nbr, gen.NEIGHBOUR_CAPACITY))
+        assert gen.collision_floors(category, 400) >= (gen.CELL_CAPACITY, gen.NEIGHBOUR_CAPACITY)
+    assert gen.collision_floors("pants", 2000) == (48, 48)
+    assert gen.collision_floors("pants", 1000) == (24, 24)
     # an overflow grows a capacity by half, to at least 1.25 x the measured need, rounded
     grow = lambda have, need: grown_capacity(have, need, quantum=q)
     assert grow(16, 10) == 24
@@ -139,7 +148,8 @@ def test_generation_reports_and_validates(base, capsys):
     q = gen.COLLISION_QUANTUM
     for c in caps:
         assert all(v % q == 0 for v in c["initial"] + c["final"]), c
-        assert c["initial"][0] >= gen.CELL_CAPACITY and c["initial"][1] >= gen.NEIGHBOUR_CAPACITY
+        floors = gen.collision_floors(c["category"], 400)
+        assert c["initial"][0] >= floors[0] and c["initial"][1] >= floors[1]
         assert c["final"][0] >= c["initial"][0] and c["final"][1] >= c["initial"][1], c
     assert (made["retries"] > 0) == any(c["final"] != c["initial"] for c in caps)
     final = lines[-1]

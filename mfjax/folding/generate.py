@@ -52,7 +52,8 @@ CATEGORY_ID_BASE = 100_000
 # config (and so of its hash): a dataset started by an older oracle is not resumed by a
 # newer one. 2: lift ratio 0.55 -> 0.3. 3: collision capacities rounded up to multiples of
 # COLLISION_QUANTUM (the same contacts; a float's rounding may differ with the shapes).
-ORACLE_VERSION = 3
+# 4: shards start from the per-category FOLDED_COLLISION_CAPACITIES (again only shapes).
+ORACLE_VERSION = 4
 
 # Simulator capacities every shard is padded to (measured maxima of procedural garments:
 # V <= 1.01 x resolution, edges <= 2.97 V, faces <= 1.97 V, vertex degree <= 12, two-ring
@@ -66,6 +67,16 @@ EXCLUDE_VALENCE = 40
 CELL_CAPACITY = 16
 NEIGHBOUR_CAPACITY = 24
 MAX_CAPACITY_RETRIES = 4
+# (cell, neighbour) self-collision capacities the folds grow to at resolution 2000: the
+# final capacities in gen_data's report for seed 802 (session 39, H100; 32 garments a
+# shard). From the rest meshes' (24, 24) or (16, 24), every pants shard grew to 40-48 in
+# one retry, short-sleeve to (40, 64) in two, long-sleeve to (24, 40) in one; no-sleeve
+# kept (24, 24). Each retry refolds the shard with a new compilation, so a shard starts
+# here, scaled with the vertex density (resolution / FOLDED_CAPACITY_RESOLUTION); the
+# layers stacked by the folds, not the rest mesh, set what a shard needs.
+FOLDED_COLLISION_CAPACITIES = {"no-sleeve": (24, 24), "short-sleeve": (40, 64),
+                               "long-sleeve": (24, 40), "pants": (48, 48)}
+FOLDED_CAPACITY_RESOLUTION = 2000
 
 
 @dataclasses.dataclass(frozen=True)
@@ -248,20 +259,31 @@ def _to_numpy(tree):
     return jax.tree.map(np.asarray, tree)
 
 
-def build_shard_models(config: GenConfig, garments, sim_params: sim.SimParams):
+def collision_floors(category: str, resolution: int) -> tuple[int, int]:
+    """(cell, neighbour) capacities a shard of `category` starts from at `resolution`:
+    FOLDED_COLLISION_CAPACITIES scaled by resolution / FOLDED_CAPACITY_RESOLUTION, at
+    least CELL_CAPACITY / NEIGHBOUR_CAPACITY."""
+    scale = int(resolution) / FOLDED_CAPACITY_RESOLUTION
+    cell, nbr = FOLDED_COLLISION_CAPACITIES[category]
+    return (max(CELL_CAPACITY, math.ceil(cell * scale)),
+            max(NEIGHBOUR_CAPACITY, math.ceil(nbr * scale)))
+
+
+def build_shard_models(config: GenConfig, garments, sim_params: sim.SimParams, category: str):
     """Padded, stacked simulator models of `garments` (NumPy leaves, batch = len(garments)).
 
     Capacities: `base_capacities(config)`, raised to what a garment needs if it needs more;
-    collision capacities: at least CELL_CAPACITY / NEIGHBOUR_CAPACITY and the occupancy
-    measured on each rest mesh x 1.25, the max over the shard, rounded up to a multiple of
-    COLLISION_QUANTUM.
+    collision capacities: at least `collision_floors(category, config.resolution)` and the
+    occupancy measured on each rest mesh x 1.25, the max over the shard, rounded up to a
+    multiple of COLLISION_QUANTUM.
     """
     caps = base_capacities(config)
+    min_cell, min_nbr = collision_floors(category, int(config.resolution))
     for _ in range(2):
         try:
             singles = [sim.build_model(g.vertices, g.faces, sim_params, **caps,
-                                       min_cell_capacity=CELL_CAPACITY,
-                                       min_neighbour_capacity=NEIGHBOUR_CAPACITY, as_numpy=True)
+                                       min_cell_capacity=min_cell,
+                                       min_neighbour_capacity=min_nbr, as_numpy=True)
                        for g in garments]
             break
         except ValueError:
@@ -315,7 +337,8 @@ def prepare_shard(config: GenConfig, spec: ShardSpec, params: np.ndarray | None 
     """Garments and padded simulator models of one shard (host only, deterministic)."""
     sim_params = sim_params or sim.SimParams()
     garments = build_shard_garments(config, spec, params)
-    model = _pad_rows(build_shard_models(config, garments, sim_params), int(config.batch))
+    model = _pad_rows(build_shard_models(config, garments, sim_params, spec.category),
+                      int(config.batch))
     names = sorted(garments[0].keypoints)
     kps = {n: np.asarray([g.keypoints[n] for g in garments], np.int32) for n in names}
     kps = _pad_rows(kps, int(config.batch))
