@@ -132,12 +132,12 @@ def parse_subtype_weights(items) -> dict:
         for pair in rest.split(","):
             st, eq, w = pair.strip().partition("=")
             try:
+                if not eq:
+                    raise ValueError
                 weights[st.strip()] = float(w)
             except ValueError:
-                eq = ""
-            if not eq:
                 raise ValueError(f"--subtype-weights: expected SUBTYPE=W, got {pair.strip()!r} "
-                                 f"in {item!r}")
+                                 f"in {item!r}") from None
         if cat.strip() in out:
             raise ValueError(f"--subtype-weights: category {cat.strip()!r} given twice")
         out[cat.strip()] = weights

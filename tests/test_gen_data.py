@@ -24,6 +24,7 @@ from experiments import gen_data
 from mfjax import sim
 from mfjax.dataset import TrajectoryDataset, load_manifest
 from mfjax.folding import generate as gen
+from mfjax.garments.outline import SUBTYPES
 from mfjax.language import all_phrasings
 from mfjax.sim.model import grown_capacity
 
@@ -348,7 +349,7 @@ def test_subtype_weights_enter_the_config_only_when_given():
     assert "subtype_weights" not in plain.to_json()  # older sets keep their config hash
     weighted = gen.GenConfig(**{**plain.__dict__, "subtype_weights": {"pants": {"shorts": 1}}})
     assert weighted.to_json()["subtype_weights"] == {"pants": {"shorts": 1.0}}
-    shorts = 0  # SUBTYPES["pants"] = ("shorts", "trousers")
+    shorts = SUBTYPES["pants"].index("shorts")
     big = gen.GenConfig(garments={"pants": 40}, subtype_weights={"pants": {"shorts": 1}})
     assert np.all(gen.garment_params(big, "pants")[:, 0] == shorts)
     assert gen.garment_params(gen.GenConfig(garments={"pants": 40}), "pants")[:, 0].any()
