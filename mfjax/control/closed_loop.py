@@ -133,6 +133,13 @@ class LoopConfig:
       20, same draw: 0.02 m 0.88 / 0.75; pants' leg fold kept and its bottom-up fold
       re-planned, (1000, 0), 0.94 / 0.69; the other way round, (0, 1000), 0.81 / 0.88:
       re-planning the leg fold is what zero-shot pants need.
+      With 1000 m a grasp round executes its first plan to its end (20 frames, then its
+      last frame held for the rest of the segment), plans once more, and may regrasp:
+      the open loop plus a re-plan at the plan's horizon. Session 40 (the session-38
+      CVAE, resolution 2000, the validation draw's 64 held-out pants in one batch, CPU):
+      61 against the default's 58 (four shorts gained, one lost); on one H100 the open
+      loop itself folded 182 against the default's 176 of 192 held-out pants over three
+      draws. Not the default yet: tops are not measured with it.
     regrasps: extra grasp rounds a stage may run (default 1; 0: one round). After a
       round's release and settle the loop observes and plans the stage once more; while
       that plan still moves some point more than `regrasp_motion`, the stage grasps anew
