@@ -411,18 +411,23 @@ def main(argv=None) -> int:
 
     # Every loop's fields, checked against LoopConfig's bounds before any model loads.
     # Rows keep their names; one that --set changed says so in Table III.
+    # Only the rows that run are checked: --zero-shot-only and --arm-only run no Table III.
     try:
         sets = loop_sets(args)
         main_kw, main_set = row_config(MAIN, ABLATIONS[MAIN], args, sets)
         LoopConfig(**main_kw).validate()
-        ablations = {}
-        for name, kw in ablation_rows(args).items():
-            kw, applied = row_config(name, kw, args, sets)
-            LoopConfig(**kw).validate()
-            what = ", ".join(f"{k}={v}" for k, v in applied.items())
-            ablations[f"{name} [set {what}]" if applied else name] = kw
     except (TypeError, ValueError) as e:
         raise SystemExit(f"evaluate: {e}")
+    ablations = {}
+    for name, kw in ({} if args.zero_shot_only or args.arm_only else ablation_rows(args)).items():
+        kw, applied = row_config(name, kw, args, sets)
+        try:
+            LoopConfig(**kw).validate()
+        except (TypeError, ValueError) as e:
+            given = f" (with --set {', '.join(f'{k}={v}' for k, v in applied.items())})" if applied else ""
+            raise SystemExit(f"evaluate: Table III's row {name!r}{given}: {e}")
+        what = ", ".join(f"{k}={v}" for k, v in applied.items())
+        ablations[f"{name} [set {what}]" if applied else name] = kw
 
     encoder = None
     if args.embeddings:
@@ -515,8 +520,6 @@ def main(argv=None) -> int:
     with_arm = (args.arm or args.arm_only or not args.quick) and not args.no_arm
     with_stages = not (args.no_stages or args.arm_only)
     n_stages = args.stage_garments if args.stage_garments is not None else (1 if args.quick else n)
-    if args.arm_only:
-        ablations = {}
     for c in tqdm(cats, desc="categories"):
         plan = list(stages_for(c))
         if args.zero_shot_only:  # (the held-out garments are not built)

@@ -187,7 +187,7 @@ def test_the_main_row_is_the_default_loop_and_stages_are_about_40_frames():
         replans_for(0)
 
 
-def test_set_changes_the_main_loop_and_leaves_the_rows_their_own_fields():
+def test_set_changes_the_main_loop_and_leaves_the_rows_their_own_fields(tmp_path):
     """--set FIELD=VALUE: the main loop takes it (replan_frames brings replans_for's plan
     cap), a Table III row keeps the fields it defines, and a bad or doubled --set is
     refused by name before any model loads."""
@@ -212,6 +212,16 @@ def test_set_changes_the_main_loop_and_leaves_the_rows_their_own_fields():
         evaluate.main(["--out", "/tmp/unused", "--regrasps", "1", "--set", "regrasps=2"])
     with pytest.raises(SystemExit, match="replan_frames"):
         evaluate.main(["--out", "/tmp/unused", "--set", "replan_frames=0"])
+    # A Table III row that cannot take a --set field is named; rows that do not run
+    # (--zero-shot-only) are not checked, so such a run gets past the loop checks.
+    with pytest.raises(SystemExit, match=r"row 'Ours-NextStep' \(with --set replan_tolerance=0.05\): "
+                                         r"replan_tolerance needs mode=\"full\""):
+        evaluate.main(["--out", "/tmp/unused", "--set", "replan_tolerance=0.05"])
+    embeddings = os.path.join(os.path.dirname(__file__), "..", "data", "checkpoints",
+                              "minilm_text_embeddings.npz")
+    with pytest.raises(ValueError, match="no model checkpoint"):
+        evaluate.main(["--out", str(tmp_path), "--zero-shot-only", "--set", "replan_tolerance=0.05",
+                       "--cvae", str(tmp_path / "missing"), "--embeddings", embeddings])
 
 
 def test_ablation_rows_select_table_three_in_parts():
