@@ -137,7 +137,8 @@ class LoopConfig:
       last frame held for the rest of the segment), plans once more, and may regrasp:
       the open loop plus a re-plan at the plan's horizon. Session 40 (the session-38
       CVAE, resolution 2000, the validation draw's 64 held-out pants in one batch, CPU):
-      61 against the default's 58 (four shorts gained, one lost); on one H100 the open
+      61 against the default's 58 (four shorts gained, one lost), zero-shot pants 47
+      against 46 (seven gained, six lost); on one H100 the open
       loop itself folded 182 against the default's 176 of 192 held-out pants over three
       draws. Not the default yet: tops are not measured with it.
     regrasps: extra grasp rounds a stage may run (default 1; 0: one round). After a
