@@ -418,15 +418,16 @@ def main(argv=None) -> int:
         LoopConfig(**main_kw).validate()
     except (TypeError, ValueError) as e:
         raise SystemExit(f"evaluate: {e}")
+    rows = ablation_rows(args)  # (parses --ablations in every mode)
     ablations = {}
-    for name, kw in ({} if args.zero_shot_only or args.arm_only else ablation_rows(args)).items():
+    for name, kw in ({} if args.zero_shot_only or args.arm_only else rows).items():
         kw, applied = row_config(name, kw, args, sets)
+        what = ", ".join(f"{k}={v}" for k, v in applied.items())
         try:
             LoopConfig(**kw).validate()
         except (TypeError, ValueError) as e:
-            given = f" (with --set {', '.join(f'{k}={v}' for k, v in applied.items())})" if applied else ""
+            given = f" (with --set {what})" if applied else ""
             raise SystemExit(f"evaluate: Table III's row {name!r}{given}: {e}")
-        what = ", ".join(f"{k}={v}" for k, v in applied.items())
         ablations[f"{name} [set {what}]" if applied else name] = kw
 
     encoder = None

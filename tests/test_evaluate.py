@@ -237,6 +237,8 @@ def test_ablation_rows_select_table_three_in_parts():
             rows("--ablations", bad)
     with pytest.raises(SystemExit, match="exclude each other"):
         rows("--ablations", "1", "--no-ablations")
+    with pytest.raises(SystemExit, match="row numbers 1-6"):  # parsed though no row runs
+        evaluate.main(["--out", "/tmp/unused", "--arm-only", "--ablations", "7"])
 
 
 def test_ablations_only_runs_table_three_alone_and_agrees_with_the_full_run(quick_run, tmp_path):
