@@ -5,8 +5,9 @@
 Prints one JSON line per batch size with "device", "what": "closed_loop", the garments in
 the batch, their (padded) vertex count, the stages, the first call's seconds (compilation
 + run), the median seconds of the repeated calls (the same garments, so nothing
-recompiles) and garments folded per minute. The shipped checkpoints are used unless
---cvae/--contact name others; the instruction is the category's default stage order.
+recompiles) and garments folded per minute. The shipped checkpoints and the shipped loop
+(`experiments.fold`'s: `cli.shipped_loop_fields`) are used unless --cvae/--contact/--set
+name others; the instruction is the category's default stage order.
 Goals (issue 8): a T-shirt's three-stage fold in <= 30 s on the 2-core CPU after
 compilation; >= 100 garments per minute on one H100.
 """
@@ -65,7 +66,7 @@ def main(argv=None) -> int:
         raise SystemExit(f"unknown category {args.category!r}; expected one of {CATEGORIES}")
     if args.repeats < 1 or min(args.batches) < 1:
         raise SystemExit("--repeats and --batches must be >= 1")
-    from mfjax.control.cli import loop_overrides  # refused before the models load
+    from mfjax.control.cli import loop_overrides, shipped_loop_fields  # refused before the models load
     try:
         over = loop_overrides(args.set)
     except ValueError as e:
@@ -80,6 +81,9 @@ def main(argv=None) -> int:
     stages = episode.stages_from_tasks(task_ids, encoder)
     if args.regrasps is not None:
         over["regrasps"] = args.regrasps
+    # The shipped loop (experiments.fold's), unless --set names the fields it sets.
+    shipped = shipped_loop_fields(over.get("mode", "full"), over.get("observe", "vertices"))
+    over = {**shipped, **over}
     try:
         config = LoopConfig(**over).validate()
     except (TypeError, ValueError) as e:

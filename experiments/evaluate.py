@@ -48,24 +48,32 @@ import time
 
 import numpy as np
 
-from mfjax.control.cli import add_grasp_round_flags, grasp_round_switches
+from mfjax.control.cli import add_grasp_round_flags, grasp_round_switches, shipped_loop_fields
 from mfjax.sim_options import STRETCH_KERNELS
 
 CATS = ("no-sleeve", "short-sleeve", "long-sleeve", "pants")
-# Table III rows: name -> LoopConfig overrides. MAIN (LoopConfig's default: re-plan every
-# 15 frames) is every other table's loop; the paper's own loop re-plans every 10 frames
-# ("Ours-10frames"). The ablations of the loop keep MAIN's segment length. max_replans is
-# `closed_loop.replans_for(replan_frames)` (stages of about 40 frames; a test checks it).
-MAIN = "Ours (re-plan every 15 frames)"
+# Table III rows: name -> LoopConfig overrides. MAIN (the shipped loop: segments of 15
+# frames, each grasp round following its plan to the plan's end before planning again,
+# `cli.shipped_loop_fields`) is every other table's loop; the paper's own loop re-plans
+# every 10 frames ("Ours-10frames"), and the last row is the main loop of sessions 8-40,
+# which re-plans every 15. The re-planning rows set their tolerance 0 themselves, so
+# `--set replan_tolerance` leaves them as named. The ablations of the loop keep MAIN's
+# segment length. max_replans is `closed_loop.replans_for(replan_frames)` (stages of
+# about 40 frames; a test checks it). Rows keep their numbers (--ablations R) from
+# before the last was added.
+MAIN = "Ours (follow each plan to its end)"
 ABLATIONS = {
-    MAIN: dict(mode="full", replan_frames=15, max_replans=3),
-    "Ours-10frames (the paper's)": dict(mode="full", replan_frames=10, max_replans=4),
-    "Ours-5frames": dict(mode="full", replan_frames=5, max_replans=8),
+    MAIN: dict(mode="full", replan_frames=15, max_replans=3, **shipped_loop_fields("full")),
+    "Ours-10frames (the paper's)": dict(mode="full", replan_frames=10, max_replans=4,
+                                        replan_tolerance=0.0),
+    "Ours-5frames": dict(mode="full", replan_frames=5, max_replans=8, replan_tolerance=0.0),
     "Ours-NextStep": dict(mode="next_step", replan_frames=15, max_replans=3),
     "Ours w/o contact model": dict(mode="no_contact", replan_frames=15, max_replans=3),
     # One plan per stage, executed in segments until it ends (20 frames: two of 15), and
     # one grasp round (a later round would observe and plan again).
     "Ours w/o closed loop": dict(mode="open_loop", replan_frames=15, max_replans=2, regrasps=0),
+    "Ours (re-plan every 15 frames)": dict(mode="full", replan_frames=15, max_replans=3,
+                                           replan_tolerance=0.0),
 }
 
 # Table I's rows: the episodes.jsonl tag of each set -> its name in the table (one order).
@@ -105,7 +113,8 @@ def parse_args(argv=None):
     p.add_argument("--ablations", default=None, metavar="ROWS",
                    help="Table III rows to run, by number in the table's order (1 ours, "
                         "2 the paper's 10 frames, 3 5 frames, 4 next step, 5 w/o contact "
-                        "model, 6 w/o closed loop), comma-separated, e.g. 1,3; default all "
+                        "model, 6 w/o closed loop, 7 re-plan every 15 frames: the main "
+                        "loop of sessions 8-40), comma-separated, e.g. 1,3; default all "
                         "(--quick: 1 and 6); so the table can be run in parts")
     p.add_argument("--ablations-only", action="store_true",
                    help="only Table III's rows (--ablations) on the held-out garments: no "
@@ -123,8 +132,9 @@ def parse_args(argv=None):
     p.add_argument("--replan-tolerance", type=float, default=None,
                    help="metres: re-plan only when the observed cloud has left the executed "
                         "plan by more than this mean distance (LoopConfig.replan_tolerance; "
-                        "0: re-plan every segment; default: LoopConfig's); the full loop and "
-                        "its re-planning rows only")
+                        "0: re-plan every segment; default: each row's own, the main loop's "
+                        "1000 (follow each plan to its end) and the re-planning rows' 0); "
+                        "sets it in every full-mode row")
     add_grasp_round_flags(p, "; every row but the open loop's")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="a LoopConfig field of the main loop (Tables I, II, IV, V and Table "

@@ -21,7 +21,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
-from mfjax.control.cli import add_grasp_round_flags, grasp_round_switches
+from mfjax.control.cli import add_grasp_round_flags, grasp_round_switches, shipped_loop_fields
 
 
 def parse_args(argv=None):
@@ -38,9 +38,11 @@ def parse_args(argv=None):
     p.add_argument("--mode", default="full", choices=("full", "next_step", "no_contact", "open_loop"))
     p.add_argument("--replan-frames", type=int, default=15,
                    help="frames per plan (the paper's 10; stages keep about 40 frames of plans)")
-    p.add_argument("--replan-tolerance", type=float, default=0.0,
+    p.add_argument("--replan-tolerance", type=float, default=None,
                    help="metres: re-plan only when the observed cloud has left the plan by "
-                        "more than this mean distance (0: re-plan every segment; full mode)")
+                        "more than this mean distance (0: re-plan every segment; full mode "
+                        "with --observe vertices; default there 1000: each grasp round "
+                        "follows its plan to the plan's end, then plans again; else 0)")
     add_grasp_round_flags(p)
     p.add_argument("--robot", default="floating", choices=("floating", "arm"),
                    help="floating grippers, or two xArm6 arms executing them (drawn in the GIF)")
@@ -95,12 +97,15 @@ def main(argv=None) -> int:
     from mfjax.language import InstructionError
 
     switches = grasp_round_switches(args)
+    tolerance = args.replan_tolerance
+    if tolerance is None:  # the shipped loop's, where it applies
+        tolerance = shipped_loop_fields(args.mode, args.observe).get("replan_tolerance", 0.0)
     if args.mode == "open_loop":  # one grasp round: a later one would observe and plan again
         switches.setdefault("regrasps", 0)
     try:  # LoopConfig.validate bounds the loop's flags
         config = LoopConfig(mode=args.mode, replan_frames=args.replan_frames,
                             max_replans=replans_for(args.replan_frames), robot=args.robot,
-                            observe=args.observe, replan_tolerance=args.replan_tolerance,
+                            observe=args.observe, replan_tolerance=tolerance,
                             **switches).validate()
     except ValueError as e:
         flag = ("--replan-tolerance" if "replan_tolerance" in str(e) else

@@ -176,9 +176,22 @@ def test_loop_switch_flags_map_to_the_loop_config():
     LoopConfig(**evaluate.ABLATIONS["Ours w/o closed loop"]).validate()  # no grasp rounds
 
 
-def test_the_main_row_is_the_default_loop_and_stages_are_about_40_frames():
+def test_the_main_row_is_the_shipped_loop_and_stages_are_about_40_frames():
+    from mfjax.control.cli import SHIPPED_REPLAN_TOLERANCE, shipped_loop_fields
     from mfjax.control.closed_loop import LoopConfig, replans_for
-    assert LoopConfig(**evaluate.ABLATIONS[evaluate.MAIN]) == LoopConfig()
+    # The shipped loop: LoopConfig's defaults but for the plan-following tolerance.
+    main = LoopConfig(**evaluate.ABLATIONS[evaluate.MAIN]).validate()
+    assert main == LoopConfig(replan_tolerance=SHIPPED_REPLAN_TOLERANCE)
+    assert main.tolerance_on and LoopConfig().replan_tolerance == 0.0
+    # The re-planning rows re-plan every segment, the former main loop among them.
+    former = LoopConfig(**evaluate.ABLATIONS["Ours (re-plan every 15 frames)"]).validate()
+    assert former == LoopConfig()
+    for name in ("Ours-10frames (the paper's)", "Ours-5frames"):
+        assert evaluate.ABLATIONS[name]["replan_tolerance"] == 0.0, name
+    # Where the tolerance cannot apply, the shipped loop is LoopConfig's.
+    assert shipped_loop_fields("open_loop") == {} and shipped_loop_fields("full", "camera") == {}
+    # Rows 1-6 keep the numbers of earlier sessions' commands (--ablations 6: open loop).
+    assert list(evaluate.ABLATIONS).index("Ours w/o closed loop") == 5
     for name, kw in evaluate.ABLATIONS.items():
         if kw["mode"] != "open_loop":
             assert kw["max_replans"] == replans_for(kw["replan_frames"]), name
@@ -214,6 +227,13 @@ def test_set_changes_the_main_loop_and_leaves_the_rows_their_own_fields(tmp_path
         evaluate.main(["--out", "/tmp/unused", "--set", "replan_frames=0"])
     # A Table III row that cannot take a --set field is named; rows that do not run
     # (--zero-shot-only) are not checked, so such a run gets past the loop checks.
+    # A row that sets its own tolerance (the re-planning rows) keeps it under --set.
+    tol = evaluate.parse_args(["--out", "/tmp/unused", "--set", "replan_tolerance=0.05"])
+    kw, applied = evaluate.row_config(five, evaluate.ABLATIONS[five], tol, evaluate.loop_sets(tol))
+    assert kw["replan_tolerance"] == 0.0 and applied == {}
+    kw, applied = evaluate.row_config(evaluate.MAIN, evaluate.ABLATIONS[evaluate.MAIN], tol,
+                                      evaluate.loop_sets(tol))
+    assert kw["replan_tolerance"] == 0.05 and applied == {"replan_tolerance": 0.05}
     with pytest.raises(SystemExit, match=r"row 'Ours-NextStep' \(with --set replan_tolerance=0.05\): "
                                          r"replan_tolerance needs mode=\"full\""):
         evaluate.main(["--out", "/tmp/unused", "--set", "replan_tolerance=0.05"])
@@ -232,13 +252,14 @@ def test_ablation_rows_select_table_three_in_parts():
     assert rows("--no-ablations") == [] and rows("--quick", "--no-ablations") == []
     assert rows("--ablations", "3,1,3") == [names[0], names[2]]  # table order, once each
     assert rows("--quick", "--ablations", "4") == [names[3]]     # explicit rows win
-    for bad in ("0", "7", "x", ","):
-        with pytest.raises(SystemExit, match="row numbers 1-6"):
+    assert rows("--ablations", "7") == [names[6]] == ["Ours (re-plan every 15 frames)"]
+    for bad in ("0", "8", "x", ","):
+        with pytest.raises(SystemExit, match="row numbers 1-7"):
             rows("--ablations", bad)
     with pytest.raises(SystemExit, match="exclude each other"):
         rows("--ablations", "1", "--no-ablations")
-    with pytest.raises(SystemExit, match="row numbers 1-6"):  # parsed though no row runs
-        evaluate.main(["--out", "/tmp/unused", "--arm-only", "--ablations", "7"])
+    with pytest.raises(SystemExit, match="row numbers 1-7"):  # parsed though no row runs
+        evaluate.main(["--out", "/tmp/unused", "--arm-only", "--ablations", "8"])
 
 
 def test_ablations_only_runs_table_three_alone_and_agrees_with_the_full_run(quick_run, tmp_path):

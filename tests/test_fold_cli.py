@@ -36,6 +36,13 @@ def test_fold_writes_the_gif_the_png_and_the_metrics(small_fold):
                             and m["area_ratio"] <= t["max_area_ratio"])
     assert len(m["plans_per_stage"]) == 1
     assert len(m["grasp_rounds_per_stage"]) == 1 and m["grasp_rounds_per_stage"][0] >= 1
+    # The main job folds with the shipped loop, evaluate's main row.
+    from experiments import evaluate
+    from mfjax.control.closed_loop import LoopConfig
+    loop = json.load(open(os.path.join(out, "config.json")))["loop"]
+    main = LoopConfig(**evaluate.ABLATIONS[evaluate.MAIN])
+    for key in ("mode", "replan_frames", "max_replans", "replan_tolerance", "observe"):
+        assert loop[key] == getattr(main, key), key
 
 
 @pytest.mark.parametrize("argv, message", [
@@ -49,6 +56,8 @@ def test_fold_writes_the_gif_the_png_and_the_metrics(small_fold):
     (["--category", "pants", "--regrasp-length", "-0.5"], "--regrasp-length: LoopConfig.regrasp_length must be"),
     (["--category", "pants", "--replan-tolerance", "0.05", "--mode", "open_loop"],
      '--replan-tolerance: replan_tolerance needs mode="full"'),
+    (["--category", "pants", "--replan-tolerance", "1000", "--observe", "camera"],
+     '--replan-tolerance: replan_tolerance needs mode="full", observe="vertices"'),
 ])
 def test_bad_input_is_refused_with_a_message(argv, message, tmp_path, capsys):
     if "--instruction" not in argv:

@@ -1,10 +1,28 @@
-"""The closed loop's settings on the command line: the grasp-round flags `experiments.fold`
-and `experiments.evaluate` share, and the `--set FIELD=VALUE` parser of
-`experiments.evaluate` and `experiments.bench_fold` (defaults stay `LoopConfig`'s)."""
+"""The closed loop's settings on the command line: the shipped loop's fields beyond
+`LoopConfig`'s defaults, the grasp-round flags `experiments.fold` and `experiments.evaluate`
+share, and the `--set FIELD=VALUE` parser of `experiments.evaluate` and
+`experiments.bench_fold` (other defaults stay `LoopConfig`'s)."""
 
 from __future__ import annotations
 
 import argparse
+
+# The shipped loop's LoopConfig.replan_tolerance (metres): no execution leaves a plan by a
+# kilometre, so each grasp round follows its plan to the plan's end, then plans again.
+# Session 41 (one H100, 64 garments a cell) against re-planning every segment: pants
+# 183 / 176 of 192 held-out over three draws, 159 / 143 of 192 zero-shot; the tops' seven
+# cells 441 / 441 of 448 (see LoopConfig.replan_tolerance).
+SHIPPED_REPLAN_TOLERANCE = 1000.0
+
+
+def shipped_loop_fields(mode: str = "full", observe: str = "vertices") -> dict:
+    """The `LoopConfig` fields in which the shipped loop (`experiments.fold`'s default,
+    `experiments.evaluate`'s main row, `experiments.bench_fold`) differs from
+    `LoopConfig`'s defaults, for a loop of `mode` observing `observe`: the tolerance
+    where it applies (mode "full" with fixed vertex ids), else none."""
+    if mode == "full" and observe == "vertices":
+        return {"replan_tolerance": SHIPPED_REPLAN_TOLERANCE}
+    return {}
 
 
 def add_grasp_round_flags(p: argparse.ArgumentParser, regrasps_note: str = "") -> None:

@@ -140,7 +140,16 @@ class LoopConfig:
       61 against the default's 58 (four shorts gained, one lost), zero-shot pants 47
       against 46 (seven gained, six lost); on one H100 the open
       loop itself folded 182 against the default's 176 of 192 held-out pants over three
-      draws. Not the default yet: tops are not measured with it.
+      draws. Session 41 (one H100, every cell of both settings in one session, 64 garments
+      a cell), 1000 against 0: pants held-out 62 / 59, 59 / 60, 62 / 57 on the validation,
+      third and test draws (183 / 176 of 192; 12 garments gained, 5 lost), zero-shot 51 /
+      45, 55 / 48, 53 / 50 (159 / 143 of 192; 26 gained, 10 lost, two-sided sign test
+      p = 0.01); the tops, test draw, held-out no-sleeve 64 / 63, short- and long-sleeve
+      64 / 64, zero-shot no-sleeve 64 / 62, short-sleeve 60 / 63 (and 63 / 61 on the
+      third draw), long-sleeve 62 / 64: 441 / 441 of 448. So the shipped loop sets 1000
+      (`cli.SHIPPED_REPLAN_TOLERANCE`: `experiments.fold`'s default, `experiments.evaluate`'s
+      main row); this default stays 0, the re-planning loop the other modes and the
+      camera observation share.
     regrasps: extra grasp rounds a stage may run (default 1; 0: one round). After a
       round's release and settle the loop observes and plans the stage once more; while
       that plan still moves some point more than `regrasp_motion`, the stage grasps anew
