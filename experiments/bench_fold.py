@@ -82,7 +82,8 @@ def main(argv=None) -> int:
     if args.regrasps is not None:
         over["regrasps"] = args.regrasps
     # The shipped loop (experiments.fold's), unless --set names the fields it sets.
-    shipped = shipped_loop_fields(over.get("mode", "full"), over.get("observe", "vertices"))
+    shipped = shipped_loop_fields(over.get("mode", "full"), over.get("observe", "vertices"),
+                                  over.get("finish_plan", False))
     over = {**shipped, **over}
     try:
         config = LoopConfig(**over).validate()

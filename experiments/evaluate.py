@@ -208,7 +208,14 @@ def row_config(name: str, row_kw: dict, args, sets: dict) -> tuple[dict, dict]:
     (`loop_sets`). A field that a row other than MAIN defines itself (its mode, segment
     length, plan cap) stays the row's."""
     applied = {k: v for k, v in sets.items() if name == MAIN or k not in row_kw}
-    return {**row_kw, **loop_switches(args, row_kw["mode"]), **applied}, applied
+    kw = {**row_kw, **loop_switches(args, row_kw["mode"]), **applied}
+    if name == MAIN and "replan_tolerance" not in applied and args.replan_tolerance is None:
+        # The shipped tolerance goes with the loop it applies to: --set mode=open_loop or
+        # finish_plan=True make the main loop one that re-plans by its own rule.
+        kw.pop("replan_tolerance", None)
+        kw.update(shipped_loop_fields(kw["mode"], kw.get("observe", "vertices"),
+                                      kw.get("finish_plan", False)))
+    return kw, applied
 
 
 def ablation_rows(args) -> dict:

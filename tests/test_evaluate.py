@@ -190,6 +190,7 @@ def test_the_main_row_is_the_shipped_loop_and_stages_are_about_40_frames():
         assert evaluate.ABLATIONS[name]["replan_tolerance"] == 0.0, name
     # Where the tolerance cannot apply, the shipped loop is LoopConfig's.
     assert shipped_loop_fields("open_loop") == {} and shipped_loop_fields("full", "camera") == {}
+    assert shipped_loop_fields("full", "vertices", finish_plan=True) == {}
     # Rows 1-6 keep the numbers of earlier sessions' commands (--ablations 6: open loop).
     assert list(evaluate.ABLATIONS).index("Ours w/o closed loop") == 5
     for name, kw in evaluate.ABLATIONS.items():
@@ -234,6 +235,19 @@ def test_set_changes_the_main_loop_and_leaves_the_rows_their_own_fields(tmp_path
     kw, applied = evaluate.row_config(evaluate.MAIN, evaluate.ABLATIONS[evaluate.MAIN], tol,
                                       evaluate.loop_sets(tol))
     assert kw["replan_tolerance"] == 0.05 and applied == {"replan_tolerance": 0.05}
+    # --set making the main loop one the tolerance cannot apply to drops the shipped one.
+    for extra in (["mode=open_loop", "regrasps=0"], ["finish_plan=True"]):
+        a = evaluate.parse_args(["--out", "/tmp/unused", *sum((["--set", e] for e in extra), [])])
+        kw, _ = evaluate.row_config(evaluate.MAIN, evaluate.ABLATIONS[evaluate.MAIN], a,
+                                    evaluate.loop_sets(a))
+        assert "replan_tolerance" not in kw, extra
+        LoopConfig(**kw).validate()
+    a = evaluate.parse_args(["--out", "/tmp/unused", "--set", "mode=open_loop",
+                             "--set", "replan_tolerance=1000"])  # asked for both: refused
+    kw, _ = evaluate.row_config(evaluate.MAIN, evaluate.ABLATIONS[evaluate.MAIN], a,
+                                evaluate.loop_sets(a))
+    with pytest.raises(ValueError, match="replan_tolerance needs"):
+        LoopConfig(**kw).validate()
     with pytest.raises(SystemExit, match=r"row 'Ours-NextStep' \(with --set replan_tolerance=0.05\): "
                                          r"replan_tolerance needs mode=\"full\""):
         evaluate.main(["--out", "/tmp/unused", "--set", "replan_tolerance=0.05"])

@@ -15,12 +15,13 @@ import argparse
 SHIPPED_REPLAN_TOLERANCE = 1000.0
 
 
-def shipped_loop_fields(mode: str = "full", observe: str = "vertices") -> dict:
+def shipped_loop_fields(mode: str = "full", observe: str = "vertices",
+                        finish_plan: bool = False) -> dict:
     """The `LoopConfig` fields in which the shipped loop (`experiments.fold`'s default,
     `experiments.evaluate`'s main row, `experiments.bench_fold`) differs from
-    `LoopConfig`'s defaults, for a loop of `mode` observing `observe`: the tolerance
-    where it applies (mode "full" with fixed vertex ids), else none."""
-    if mode == "full" and observe == "vertices":
+    `LoopConfig`'s defaults, for a loop with these fields: the tolerance where it applies
+    (mode "full" with fixed vertex ids, no finish_plan), else none."""
+    if mode == "full" and observe == "vertices" and not finish_plan:
         return {"replan_tolerance": SHIPPED_REPLAN_TOLERANCE}
     return {}
 
