@@ -11,7 +11,8 @@ import argparse
 # kilometre, so each grasp round follows its plan to the plan's end, then plans again.
 # Session 41 (one H100, 64 garments a cell) against re-planning every segment: pants
 # 183 / 176 of 192 held-out over three draws, 159 / 143 of 192 zero-shot; the tops' seven
-# cells 441 / 441 of 448 (see LoopConfig.replan_tolerance).
+# cells 441 / 441 of 448, and an eighth, long-sleeve zero-shot, 64 / 61 on the CPU (see
+# LoopConfig.replan_tolerance).
 SHIPPED_REPLAN_TOLERANCE = 1000.0
 
 

@@ -146,7 +146,8 @@ class LoopConfig:
       45, 55 / 48, 53 / 50 (159 / 143 of 192; 26 gained, 10 lost, two-sided sign test
       p = 0.01); the tops, test draw, held-out no-sleeve 64 / 63, short- and long-sleeve
       64 / 64, zero-shot no-sleeve 64 / 62, short-sleeve 60 / 63 (and 63 / 61 on the
-      third draw), long-sleeve 62 / 64: 441 / 441 of 448. So the shipped loop sets 1000
+      third draw), long-sleeve 62 / 64: 441 / 441 of 448; long-sleeve zero-shot on the
+      third draw 64 / 61 (one batch, CPU). So the shipped loop sets 1000
       (`cli.SHIPPED_REPLAN_TOLERANCE`: `experiments.fold`'s default, `experiments.evaluate`'s
       main row); this default stays 0, the re-planning loop the other modes and the
       camera observation share.
