@@ -218,6 +218,14 @@ def row_config(name: str, row_kw: dict, args, sets: dict) -> tuple[dict, dict]:
     return kw, applied
 
 
+def main_fields(kw: dict) -> dict:
+    """The fields of a loop's `kw` (a `row_config`) that differ from `LoopConfig`'s
+    defaults: what the tables' header says of the main loop."""
+    from mfjax.control.closed_loop import LoopConfig
+    default = LoopConfig()
+    return {k: v for k, v in kw.items() if getattr(default, k) != v}
+
+
 def ablation_rows(args) -> dict:
     """Table III's rows to run (name -> LoopConfig overrides) from --ablations /
     --no-ablations / --quick; a bad --ablations is refused with the valid numbers."""
@@ -621,6 +629,7 @@ def main(argv=None) -> int:
              f"{'quick (CPU) run' if args.quick else 'full run'}; "
              f"loop switches {loop_switches(args)}"
              + (f"; --set {main_set} (the main loop)" if main_set else "")
+             + f"; main loop (Tables I, II, IV, V) {main_fields(main_kw)}"
              + f"; stretch pass {stretch_kernel.resolved(sim_params(args))}"
              + f"; {time.time() - t0:.0f} s.\n\n")
     if table1:

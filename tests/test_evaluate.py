@@ -46,6 +46,8 @@ def test_writes_every_table(quick_run):
     assert f"rect ≥ {th['min_rectangularity']}, area ≤ {th['max_area_ratio']}" in text
     for title in ("Table I", "Table III", "Table V"):
         assert title in text
+    # The header names the main loop's fields beyond LoopConfig's defaults.
+    assert "main loop (Tables I, II, IV, V) {'replan_tolerance': 1000.0}" in text
 
 
 def test_tables_are_the_means_of_their_episodes(quick_run):
@@ -181,6 +183,8 @@ def test_the_main_row_is_the_shipped_loop_and_stages_are_about_40_frames():
     from mfjax.control.closed_loop import LoopConfig, replans_for
     # The shipped loop: LoopConfig's defaults but for the plan-following tolerance.
     main = LoopConfig(**evaluate.ABLATIONS[evaluate.MAIN]).validate()
+    assert evaluate.main_fields(evaluate.ABLATIONS[evaluate.MAIN]) == {
+        "replan_tolerance": SHIPPED_REPLAN_TOLERANCE}
     assert main == LoopConfig(replan_tolerance=SHIPPED_REPLAN_TOLERANCE)
     assert main.tolerance_on and LoopConfig().replan_tolerance == 0.0
     # The re-planning rows re-plan every segment, the former main loop among them.
