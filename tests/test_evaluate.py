@@ -230,8 +230,6 @@ def test_set_changes_the_main_loop_and_leaves_the_rows_their_own_fields(tmp_path
         evaluate.main(["--out", "/tmp/unused", "--regrasps", "1", "--set", "regrasps=2"])
     with pytest.raises(SystemExit, match="replan_frames"):
         evaluate.main(["--out", "/tmp/unused", "--set", "replan_frames=0"])
-    # A Table III row that cannot take a --set field is named; rows that do not run
-    # (--zero-shot-only) are not checked, so such a run gets past the loop checks.
     # A row that sets its own tolerance (the re-planning rows) keeps it under --set.
     tol = evaluate.parse_args(["--out", "/tmp/unused", "--set", "replan_tolerance=0.05"])
     kw, applied = evaluate.row_config(five, evaluate.ABLATIONS[five], tol, evaluate.loop_sets(tol))
@@ -252,6 +250,8 @@ def test_set_changes_the_main_loop_and_leaves_the_rows_their_own_fields(tmp_path
                                 evaluate.loop_sets(a))
     with pytest.raises(ValueError, match="replan_tolerance needs"):
         LoopConfig(**kw).validate()
+    # A Table III row that cannot take a --set field is named; rows that do not run
+    # (--zero-shot-only) are not checked, so such a run gets past the loop checks.
     with pytest.raises(SystemExit, match=r"row 'Ours-NextStep' \(with --set replan_tolerance=0.05\): "
                                          r"replan_tolerance needs mode=\"full\""):
         evaluate.main(["--out", "/tmp/unused", "--set", "replan_tolerance=0.05"])
