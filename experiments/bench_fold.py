@@ -82,9 +82,7 @@ def main(argv=None) -> int:
     if args.regrasps is not None:
         over["regrasps"] = args.regrasps
     # The shipped loop (experiments.fold's), unless --set names the fields it sets.
-    shipped = shipped_loop_fields(over.get("mode", "full"), over.get("observe", "vertices"),
-                                  over.get("finish_plan", False))
-    over = {**shipped, **over}
+    over = {**shipped_loop_fields(over), **over}
     try:
         config = LoopConfig(**over).validate()
     except (TypeError, ValueError) as e:

@@ -63,7 +63,7 @@ CATS = ("no-sleeve", "short-sleeve", "long-sleeve", "pants")
 # before the last was added.
 MAIN = "Ours (follow each plan to its end)"
 ABLATIONS = {
-    MAIN: dict(mode="full", replan_frames=15, max_replans=3, **shipped_loop_fields("full")),
+    MAIN: dict(mode="full", replan_frames=15, max_replans=3, **shipped_loop_fields()),
     "Ours-10frames (the paper's)": dict(mode="full", replan_frames=10, max_replans=4,
                                         replan_tolerance=0.0),
     "Ours-5frames": dict(mode="full", replan_frames=5, max_replans=8, replan_tolerance=0.0),
@@ -213,8 +213,7 @@ def row_config(name: str, row_kw: dict, args, sets: dict) -> tuple[dict, dict]:
         # The shipped tolerance goes with the loop it applies to: --set mode=open_loop or
         # finish_plan=True make the main loop one that re-plans by its own rule.
         kw.pop("replan_tolerance", None)
-        kw.update(shipped_loop_fields(kw["mode"], kw.get("observe", "vertices"),
-                                      kw.get("finish_plan", False)))
+        kw.update(shipped_loop_fields(kw))
     return kw, applied
 
 

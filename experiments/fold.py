@@ -99,7 +99,8 @@ def main(argv=None) -> int:
     switches = grasp_round_switches(args)
     tolerance = args.replan_tolerance
     if tolerance is None:  # the shipped loop's, where it applies
-        tolerance = shipped_loop_fields(args.mode, args.observe).get("replan_tolerance", 0.0)
+        shipped = shipped_loop_fields({"mode": args.mode, "observe": args.observe})
+        tolerance = shipped.get("replan_tolerance", 0.0)
     if args.mode == "open_loop":  # one grasp round: a later one would observe and plan again
         switches.setdefault("regrasps", 0)
     try:  # LoopConfig.validate bounds the loop's flags

@@ -193,8 +193,10 @@ def test_the_main_row_is_the_shipped_loop_and_stages_are_about_40_frames():
     for name in ("Ours-10frames (the paper's)", "Ours-5frames"):
         assert evaluate.ABLATIONS[name]["replan_tolerance"] == 0.0, name
     # Where the tolerance cannot apply, the shipped loop is LoopConfig's.
-    assert shipped_loop_fields("open_loop") == {} and shipped_loop_fields("full", "camera") == {}
-    assert shipped_loop_fields("full", "vertices", finish_plan=True) == {}
+    assert shipped_loop_fields({"mode": "open_loop"}) == {}
+    assert shipped_loop_fields({"mode": "full", "observe": "camera"}) == {}
+    assert shipped_loop_fields({"finish_plan": True}) == {}
+    assert shipped_loop_fields() == shipped_loop_fields({"mode": "full", "observe": "vertices"})
     # Rows 1-6 keep the numbers of earlier sessions' commands (--ablations 6: open loop).
     assert list(evaluate.ABLATIONS).index("Ours w/o closed loop") == 5
     for name, kw in evaluate.ABLATIONS.items():

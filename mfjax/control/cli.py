@@ -16,13 +16,16 @@ import argparse
 SHIPPED_REPLAN_TOLERANCE = 1000.0
 
 
-def shipped_loop_fields(mode: str = "full", observe: str = "vertices",
-                        finish_plan: bool = False) -> dict:
+def shipped_loop_fields(fields: dict | None = None) -> dict:
     """The `LoopConfig` fields in which the shipped loop (`experiments.fold`'s default,
     `experiments.evaluate`'s main row, `experiments.bench_fold`) differs from
-    `LoopConfig`'s defaults, for a loop with these fields: the tolerance where it applies
-    (mode "full" with fixed vertex ids, no finish_plan), else none."""
-    if mode == "full" and observe == "vertices" and not finish_plan:
+    `LoopConfig`'s defaults, for a loop whose other fields are `fields` (`LoopConfig`
+    keyword arguments; a missing mode, observe or finish_plan is LoopConfig's "full",
+    "vertices", False): the tolerance where it applies (mode "full" with fixed vertex
+    ids, no finish_plan), else none."""
+    fields = fields or {}
+    if (fields.get("mode", "full") == "full" and fields.get("observe", "vertices") == "vertices"
+            and not fields.get("finish_plan", False)):
         return {"replan_tolerance": SHIPPED_REPLAN_TOLERANCE}
     return {}
 
