@@ -14,6 +14,10 @@ successes of 64 flipped), while loops run in one process repeat their folds (63 
 final states alike between two loops whose difference never came into play). A
 comparison across processes therefore carries that noise; this one does not.
 
+`--length-range LO,HI` keeps the drawn garments of a length in [LO, HI) metres. A garment's
+key and observed points follow its row among those kept, so it folds otherwise than in the
+whole draw's run; every loop of the run still folds it alike.
+
 Writes DIR/episodes.jsonl (one row per garment and loop: metrics, subtype, length, per
 stage the area ratio, plans, grasp rounds and the regrasp check's plan motion after the
 stage) and DIR/compare.md / compare.csv (one row per loop).
@@ -47,6 +51,10 @@ def parse_args(argv=None):
     p.add_argument("--seed", type=int, default=4321,
                    help="the garments' draw (evaluate's --seed; 4321 the validation draw)")
     p.add_argument("--data", help="dataset dir: its held-out garments (--garment-set held-out)")
+    p.add_argument("--length-range", metavar="LO,HI", default=None,
+                   help="metres: only the drawn garments whose length (y extent, waist or "
+                        "collar to hem, as they lie) is in [LO, HI), e.g. 0,0.34 for the "
+                        "shortest shorts of the zero-shot set")
     p.add_argument("--resolution", type=int, default=2000)
     p.add_argument("--batch", type=int, default=32)
     p.add_argument("--pad-batches", choices=("auto", "on", "off"), default="auto")
@@ -56,6 +64,26 @@ def parse_args(argv=None):
     p.add_argument("--embeddings", help=".npz of precomputed text embeddings")
     p.add_argument("--compile-cache", metavar="DIR")
     return p.parse_args(argv)
+
+
+def length_range(text: str | None) -> tuple[float, float] | None:
+    """'LO,HI' -> (LO, HI) metres; None -> None. Raises ValueError naming the problem."""
+    if text is None:
+        return None
+    parts = text.split(",")
+    try:
+        lo, hi = (float(x) for x in parts)
+    except ValueError:
+        raise ValueError(f"--length-range {text!r}: expected LO,HI in metres") from None
+    if not 0.0 <= lo < hi:
+        raise ValueError(f"--length-range {text!r}: expected 0 <= LO < HI")
+    return lo, hi
+
+
+def garment_length(garment) -> float:
+    """Metres: the y extent of the garment as it lies (waist or collar to hem)."""
+    import numpy as np
+    return float(np.ptp(np.asarray(garment.vertices)[:, 1]))
 
 
 def parse_variant(spec: str) -> tuple[str, dict]:
@@ -128,6 +156,7 @@ def main(argv=None) -> int:
     if not args.variant:
         raise SystemExit("compare_loops: give at least one --variant 'NAME FIELD=VALUE ...'")
     try:
+        lengths = length_range(args.length_range)
         from mfjax.control.cli import shipped_loop_fields
         loops = {REFERENCE: shipped_loop_fields()}
         for spec in args.variant:
@@ -151,8 +180,11 @@ def main(argv=None) -> int:
     garments = (ev.zero_shot_garments(args, args.category, args.garments)
                 if args.garment_set == "zero-shot"
                 else ev.held_out_garments(args, args.category, args.garments))
+    if lengths is not None:
+        garments = [g for g in garments if lengths[0] <= garment_length(g) < lengths[1]]
     if not garments:
-        raise SystemExit(f"compare_loops: no {args.garment_set} garments of {args.category}")
+        raise SystemExit(f"compare_loops: no {args.garment_set} garments of {args.category}"
+                         + (f" with a length in {args.length_range}" if lengths else ""))
     planner = episode.load_planner(args.cvae, args.contact)
     encoder = None
     if args.embeddings:
@@ -186,7 +218,7 @@ def main(argv=None) -> int:
                 r.update(loop=name, fields=kw, garment=g.name, category=args.category,
                          garment_set=args.garment_set, seed=args.seed,
                          subtype=g.params.get("subtype") if isinstance(g.params, dict) else None,
-                         length=float(np.ptp(np.asarray(g.vertices)[:, 1])),
+                         length=garment_length(g),
                          stage_area_ratio=[float(metrics.area_ratio(g.vertices, x)) for x in ends],
                          plans_per_stage=out["trace"].plans_used[b].tolist(),
                          grasp_rounds_per_stage=out["trace"].rounds_used[b].tolist(),

@@ -79,3 +79,20 @@ def test_one_process_pairs_the_loops_and_repeats_an_identical_one(tmp_path):
     assert list(table) == ["shipped", "same", "replan"]
     assert table["same"]["alike"] == "1" and table["same"]["gained"] == table["same"]["lost"] == "0"
     assert float(table["shipped"]["sign_p"]) == 1.0
+
+
+def test_length_range_keeps_garments_by_their_y_extent():
+    assert compare_loops.length_range(None) is None
+    assert compare_loops.length_range("0,0.34") == (0.0, 0.34)
+    for bad in ("0.3", "a,b", "0.4,0.3", "-1,2"):
+        with pytest.raises(ValueError, match="--length-range"):
+            compare_loops.length_range(bad)
+    import numpy as np
+    from mfjax.garments import sample_garments
+    g = sample_garments(1234, "pants", 1, resolution=300)[0]
+    v = np.asarray(g.vertices)
+    assert compare_loops.garment_length(g) == pytest.approx(v[:, 1].max() - v[:, 1].min())
+    with pytest.raises(SystemExit, match=r"with a length in 5,6"):
+        compare_loops.main(["--out", "/tmp/unused", "--category", "pants", "--garments", "1",
+                            "--resolution", "300", "--length-range", "5,6",
+                            "--variant", "a max_replans=2"])
