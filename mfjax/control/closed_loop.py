@@ -69,12 +69,18 @@ class LoopConfig:
       as frames of the oracle's folds; with floating grippers nothing slips, so closing
       the loop less often costs little here. At resolution 2000 (session 34, 32 held-out
       pants, CPU): test draw (seed 1234) 15 frames 0.91, 10 frames 0.81, 5 frames 0.50;
-      validation draw (seed 4321) 15 frames 0.84, 20 frames (2 plans) 0.78.
+      validation draw (seed 4321) 15 frames 0.84, 20 frames (2 plans) 0.78. Session 42
+      (the plan-following shipped loop, one H200, 64 pants a cell, against it in the same
+      process): 20 frames with 2 plans gained 4 garments and lost 10 (held-out and
+      zero-shot validation draws).
     max_replans: plans per grasp round at most (a round is `max_replans * replan_frames`
       frames at most, before its settle; `replans_for` gives the count that keeps a round
       about 40 frames long: 3 at 15 frames, 4 at 10, 8 at 5; see `regrasps`). Four
       plans of 15 frames scored the default's 0.84 on session 34's validation pants
       (resolution 2000), their misses at rectangularity 0.61-0.67 instead of the area bound.
+      Session 42 (the plan-following shipped loop, where a fourth plan finishes the second
+      plan; one H200, 64 pants a cell, same process): 9 garments gained, 12 lost over two
+      held-out and two zero-shot cells.
     settle_frames: frames after each release. Session 35 (validation draw, seed 4321, 32
       held-out pants, resolution 2000, CPU): 12 instead of 6 lowered pants from 0.84 to
       0.72 (four more shorts lost, none gained).
@@ -104,6 +110,9 @@ class LoopConfig:
       side folds grasp the observed point (every shipped stage uses two grippers, so the
       stage's kind, not its gripper count, decides). At resolution 2000 "bottom_up" scored
       the default's 0.84 on session 34's validation pants (one miss folded, one lost).
+      Session 42 (the plan-following shipped loop, one H200, 64 pants a cell, same
+      process): "bottom_up" gained 11 and lost 9 over one held-out and three zero-shot
+      cells.
     contact_primary_motion: at least one contact of a stage's grasp among the points its
       plan moves at least this fraction of the most (`SelectionConfig.primary_min_motion`;
       0 turns it off). Session 10 found the shipped contact model grasping a long
@@ -133,6 +142,9 @@ class LoopConfig:
       20, same draw: 0.02 m 0.88 / 0.75; pants' leg fold kept and its bottom-up fold
       re-planned, (1000, 0), 0.94 / 0.69; the other way round, (0, 1000), 0.81 / 0.88:
       re-planning the leg fold is what zero-shot pants need.
+      Session 42 (one H200, 64 pants a cell, each against the shipped 1000 in the same
+      process, one held-out and three zero-shot cells): (1000, 0.05) gained 3 and lost 3,
+      0.05 everywhere 6 / 6, (1000, 0.1) 1 / 0.
       With 1000 m a grasp round executes its first plan to its end (20 frames, then its
       last frame held for the rest of the segment), plans once more, and may regrasp:
       the open loop plus a re-plan at the plan's horizon. Session 40 (the session-38
@@ -177,7 +189,11 @@ class LoopConfig:
       25 (test draw, 32 held-out pants, resolution 2000, CPU): after the bottom-up fold
       the check plan moved 0.38-0.55 m (1.0-1.52 lengths) in the three shorts that
       missed on area with one leg left behind, at most 0.30 m (0.66 lengths) in the
-      successes, 0.03 m in every pair of trousers.
+      successes, 0.03 m in every pair of trousers. Session 42 (the plan-following loop,
+      one H200, 64 pants a cell): after the bottom-up fold the check plan moved 0.031 m
+      (median; 10-90 %: 0.020-0.118) in the 24 shorts that missed and 0.032 m in the 73
+      that folded, so the check does not see those misses (the smallest shorts, which the
+      CVAE takes as folded).
     contact_direction: each grasp's first segment ends along the contact model's
       direction (at the plan's length; on, the default) or follows the plan's path of the
       grasped point (off). Session 25 (resolution 2000, the test draw's 11 shorts): the
