@@ -249,8 +249,9 @@ def write_tables(args, table: list[dict]) -> None:
             f"`sign_p`: exact two-sided sign test of gained against lost\n\n")
     with open(os.path.join(args.out, "compare.md"), "w") as f:
         f.write(head + markdown_table(table, cols) + "\n")
+        f.write("\n" if len(table) > 1 else "")
         for row in table[1:]:
-            f.write(f"\n- {row['loop']}: gained {', '.join(row['gained_garments']) or '-'}; "
+            f.write(f"- {row['loop']}: gained {', '.join(row['gained_garments']) or '-'}; "
                     f"lost {', '.join(row['lost_garments']) or '-'}\n")
     write_csv(os.path.join(args.out, "compare.csv"), [{k: r[k] for k in cols} for r in table])
 
