@@ -159,3 +159,59 @@ def test_per_stage_tolerances_go_to_their_stages(planner, garments, stages, alon
         assert out["frames"].shape[1] == 2 * per
         np.testing.assert_allclose(out["frames"][0, :per, :v], want, atol=1e-5, err_msg=str(tol))
         assert np.all(np.isfinite(out["frames"][0, per:, :v]))
+
+
+def _arc_retimed(path: np.ndarray, when: float) -> np.ndarray:
+    """Brute force: the polyline through path [M+1, 3] at the point a fraction
+    when / M of its length along it (dense sampling, not uniform_pace's interpolation)."""
+    m = len(path) - 1
+    fine = np.concatenate([np.linspace(path[i], path[i + 1], 2001)[:-1] for i in range(m)]
+                          + [path[-1:]])
+    run = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(fine, axis=0), axis=-1))])
+    return fine[np.argmin(np.abs(run - run[-1] * when / m))]
+
+
+def test_uniform_pace_keeps_paths_and_ends_and_evens_the_timing():
+    from mfjax.control.closed_loop import uniform_pace
+    m = 20
+    f = np.arange(m + 1)
+    front = np.zeros((m + 1, 4, 3), np.float32)
+    front[:, :, 0] = np.minimum(f / 5.0, 1.0)[:, None]  # 1 m in 5 frames, then still
+    out = np.asarray(uniform_pace(front))
+    np.testing.assert_allclose(out[:, 0, 0], f / m, atol=1e-4)  # 5 cm a frame
+    np.testing.assert_allclose(out[[0, -1]], front[[0, -1]], atol=1e-6)
+    even = np.zeros((m + 1, 2, 3), np.float32)
+    even[:, 0, 1] = 0.03 * f
+    even[:, 1, 2] = -0.01 * f
+    np.testing.assert_allclose(uniform_pace(even), even, atol=1e-5)  # already even
+    still = np.ones((m + 1, 3, 3), np.float32)
+    np.testing.assert_allclose(uniform_pace(still), still)  # a plan that holds still
+    bent = np.stack([f / m, np.sin(np.pi * f / m), 0 * f], -1)[:, None].astype(np.float32)
+    got = np.asarray(uniform_pace(bent))[:, 0]
+    for j in (3, 10, 17):
+        np.testing.assert_allclose(got[j], _arc_retimed(bent[:, 0], j), atol=3e-3)
+
+
+def test_uniform_pace_in_the_loop_executes_the_retimed_path(planner, garments, stages):
+    """With uniform_pace (and contact_direction off, so the path is the plan's) the first
+    segment's grasped points follow the moving planner's path re-timed to an even pace:
+    at frame k they are where that path is a fraction k / 20 of its length along (minus
+    the first step's trail, as in the test above)."""
+    k = LOOP.replan_frames
+    out = episode.run_closed_loop(planner, garments[:1], stages, seed=0,
+                                  config=LOOP.replace(contact_direction=False, uniform_pace=True))
+    ids = out["point_ids"][0]
+    tr = out["trace"]
+    grasped = tr.contacts[0, 0, 0][tr.contact_valid[0, 0, 0]]
+    assert len(grasped) > 0
+    model, state = episode.start_batch(garments[:1])
+    obs = np.asarray(state.positions)[0][ids]
+    scale = np.max(np.linalg.norm(obs - obs.mean(0), axis=-1))
+    u = np.arange(21) / 20
+    path = scale * np.stack([0 * u, 0.2 * u, 0.1 * np.sin(np.pi * u)], -1)
+    want = _arc_retimed(path, k) - _arc_retimed(path, 1) / LOOP.steps_per_frame
+    plain = path[k] - path[1] / LOOP.steps_per_frame
+    assert np.linalg.norm(want - plain) > 2e-3  # the re-timing moves that frame's target
+    for c in grasped:
+        v = ids[np.argmin(np.linalg.norm(obs - c, axis=-1))]
+        np.testing.assert_allclose(out["frames"][0, k - 1, v] - c, want, atol=5e-4)

@@ -203,6 +203,12 @@ class LoopConfig:
       mirror position (at resolution 600 mostly above it); turning to the direction moves that
       end by -3 to +3 cm more; with it off the cuffs ended 2.6-7.5 cm low after the
       release, so the switch alone does not align the hems.
+    uniform_pace: re-time every plan so that its points move at an even pace over its
+      frames (`uniform_pace`: the same paths, the same end, the plan's mean point motion
+      spread evenly over the M frames) before the loop executes it. The CVAE's bottom-up
+      plans of small shorts carry the hem to the waist in 6-8 of their 20 frames and then
+      hold; executed that fast, the flap flies past the waist (session 42: the garment's
+      far edge 6-10 cm beyond the plan's). Off by default.
     record_plans: keep each stage's first plan (the CVAE's trajectory from the stage's
       first observation) in `LoopTrace.plans` (off by default: the trace stays small and
       the default loop compiles as before).
@@ -228,6 +234,7 @@ class LoopConfig:
     regrasp_motion: float = struct.field(pytree_node=False, default=0.8)
     regrasp_length: float = struct.field(pytree_node=False, default=0.8)
     contact_direction: bool = struct.field(pytree_node=False, default=True)
+    uniform_pace: bool = struct.field(pytree_node=False, default=False)
 
     def validate(self) -> "LoopConfig":
         if self.mode not in MODES:
@@ -378,6 +385,25 @@ def pinch_points(points: jax.Array, contacts: jax.Array) -> jax.Array:
     return jax.vmap(lambda q: pinch_point(points, q))(contacts)
 
 
+def uniform_pace(traj: jax.Array, eps: float = 1e-6) -> jax.Array:
+    """A plan re-timed to an even pace: the same paths and end, new timing.
+
+    traj: float [M+1, N, 3], frame 0 the observation. The plan's progress after frame t
+    is its points' mean path length up to t over the whole (plus `eps` per frame, so a
+    plan that holds still keeps its timing); frame j of the result is the plan at the
+    moment its progress is j / M, linear between frames. Returns float [M+1, N, 3] with
+    frames 0 and M unchanged.
+    """
+    m = traj.shape[0] - 1
+    step = jnp.mean(jnp.linalg.norm(traj[1:] - traj[:-1], axis=-1), axis=-1) + eps  # [M]
+    progress = jnp.concatenate([jnp.zeros(1, step.dtype), jnp.cumsum(step)]) / jnp.sum(step)
+    when = jnp.interp(jnp.linspace(0.0, 1.0, m + 1), progress,
+                      jnp.arange(m + 1, dtype=progress.dtype))  # [M+1] fractional frames
+    i0 = jnp.clip(jnp.floor(when).astype(jnp.int32), 0, m - 1)
+    a = (when - i0)[:, None, None]
+    return traj[i0] * (1.0 - a) + traj[i0 + 1] * a
+
+
 def _plan(planner: Planner, points, text_embedding, key):
     return trajectory_cvae.sample_trajectory(planner.cvae_params, planner.cvae_config,
                                              points, text_embedding, key, z_scale=0.0)
@@ -516,6 +542,8 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
             else:
                 pts = st.positions[point_ids]
             traj = _plan(planner, pts, emb, k_plan)  # [21, N, 3]
+            if config.uniform_pace:
+                traj = uniform_pace(traj)
             last_frame = traj.shape[0] - 1
             # The k frames of a plan after its frame t.
             window = lambda plan, t: plan[jnp.clip(t + jnp.arange(1, k + 1), 0, last_frame)]
