@@ -207,8 +207,11 @@ class LoopConfig:
       frames (`uniform_pace`: the same paths, the same end, the plan's mean point motion
       spread evenly over the M frames) before the loop executes it. The CVAE's bottom-up
       plans of small shorts carry the hem to the waist in 6-8 of their 20 frames and then
-      hold; executed that fast, the flap flies past the waist (session 42: the garment's
-      far edge 6-10 cm beyond the plan's). Off by default.
+      hold, and the executed fold ends 6-10 cm (mean point distance) from the plan's last
+      frame. Session 42 (the 11 zero-shot shorts under 0.34 m of the validation draw,
+      resolution 2000, the shipped loop, CPU): 1 of 11 folded as with the shipped loop's
+      timing (one gained, one lost), where executing every frame in 9 or 12 simulator
+      steps instead of 6 (`steps_per_frame`) folded 4 and 6. Off by default.
     record_plans: keep each stage's first plan (the CVAE's trajectory from the stage's
       first observation) in `LoopTrace.plans` (off by default: the trace stays small and
       the default loop compiles as before).
