@@ -185,7 +185,10 @@ def main(argv=None) -> int:
     if not garments:
         raise SystemExit(f"compare_loops: no {args.garment_set} garments of {args.category}"
                          + (f" with a length in {args.length_range}" if lengths else ""))
-    planner = episode.load_planner(args.cvae, args.contact)
+    try:
+        planner = episode.load_planner(args.cvae, args.contact)
+    except ValueError as e:
+        raise SystemExit(f"compare_loops: {e}")
     encoder = None
     if args.embeddings:
         from mfjax.training.cvae import EmbeddingTable

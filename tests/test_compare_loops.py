@@ -51,6 +51,10 @@ def test_variants_are_shipped_fields_plus_their_own_and_bad_ones_are_named():
     with pytest.raises(SystemExit, match="given twice"):
         compare_loops.main(["--out", "/tmp/unused", "--category", "pants",
                             "--variant", "a max_replans=4", "--variant", "a max_replans=2"])
+    with pytest.raises(SystemExit, match="no model checkpoint"):
+        compare_loops.main(["--out", "/tmp/unused", "--category", "pants", "--garments", "1",
+                            "--resolution", "300", "--cvae", "/nonexistent/cvae",
+                            "--variant", "a max_replans=4"])
     with pytest.raises(SystemExit, match="at least one --variant"):
         compare_loops.main(["--out", "/tmp/unused", "--category", "pants"])
 
