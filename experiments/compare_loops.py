@@ -20,7 +20,8 @@ whole draw's run; every loop of the run still folds it alike.
 
 Writes DIR/episodes.jsonl (one row per garment and loop: metrics, subtype, length, per
 stage the area ratio, plans, grasp rounds and the regrasp check's plan motion after the
-stage) and DIR/compare.md / compare.csv (one row per loop).
+stage, recomputed from the stage's last frame at the observed vertex ids: the loop's own
+check for a loop that observes vertices, not a camera) and DIR/compare.md / compare.csv (one row per loop).
 """
 
 from __future__ import annotations
