@@ -173,7 +173,6 @@ def main(argv=None) -> int:
     import jax.numpy as jnp
     import numpy as np
     from tqdm import tqdm
-    from mfjax import metrics
     from mfjax.control import episode
     from mfjax.control.closed_loop import LoopConfig
     from mfjax.language import stages_for
@@ -209,23 +208,18 @@ def main(argv=None) -> int:
             out = episode.run_closed_loop(planner, chunk, stages, seed=args.seed + s,
                                           config=config, sim_params=ev.sim_params(args),
                                           round_to=ev.round_to(args))
-            ids = out["point_ids"]
             # What the regrasp check saw after each stage's last round: its plan's reach.
+            ends = out["frames"][:, per - 1::per]  # [B, S, V, 3], each stage's last frame
+            seen = np.take_along_axis(ends, out["point_ids"][:, None, :, None], axis=2)
             checks = np.stack([np.asarray(check_motion(
-                planner.cvae_params,
-                jnp.asarray(np.take_along_axis(out["frames"][:, (k + 1) * per - 1],
-                                               ids[:, :, None], axis=1)),
-                jnp.asarray(stages.embeddings[k]))) for k in range(len(tasks))], axis=1)
+                planner.cvae_params, jnp.asarray(seen[:, k]), jnp.asarray(stages.embeddings[k])))
+                for k in range(len(tasks))], axis=1)
             for b, g in enumerate(chunk[:n_real]):
                 r = episode.score(args.category, g, out["final"][b])
-                ends = out["frames"][b, per - 1::per, :g.num_vertices]
                 r.update(loop=name, fields=kw, garment=g.name, category=args.category,
                          garment_set=args.garment_set, seed=args.seed,
                          subtype=g.params.get("subtype") if isinstance(g.params, dict) else None,
-                         length=garment_length(g),
-                         stage_area_ratio=[float(metrics.area_ratio(g.vertices, x)) for x in ends],
-                         plans_per_stage=out["trace"].plans_used[b].tolist(),
-                         grasp_rounds_per_stage=out["trace"].rounds_used[b].tolist(),
+                         length=garment_length(g), **ev.stage_diagnostics(g, out, b, config),
                          check_motion_per_stage=[float(m) for m in checks[b]])
                 episodes.write(json.dumps(r) + "\n")
                 rows[g.name] = r

@@ -360,6 +360,19 @@ def batches(garments, args):
         yield s, chunk, n
 
 
+def stage_diagnostics(garment, out: dict, b: int, config) -> dict:
+    """Where garment b of a `run_closed_loop` batch `out` (folded with `config`) falls
+    short: the area ratio after each stage (its settle included), the plans each stage ran
+    (max_replans a round: the cap) and its grasp rounds."""
+    from mfjax import metrics
+    per = config.frames_per_stage
+    stage_ends = out["frames"][b, per - 1::per, :garment.num_vertices]
+    return dict(stage_area_ratio=[float(metrics.area_ratio(garment.vertices, x))
+                                  for x in stage_ends],
+                plans_per_stage=out["trace"].plans_used[b].tolist(),
+                grasp_rounds_per_stage=out["trace"].rounds_used[b].tolist())
+
+
 def pad_rows(a, rows: int):
     """a [n, ...] with its last row repeated up to `rows`."""
     a = np.asarray(a)
@@ -425,7 +438,7 @@ def main(argv=None) -> int:
                          "and --no-zero-shot")
     from experiments.gen_data import use_compile_cache
     use_compile_cache(args.compile_cache)
-    from mfjax import metrics, render
+    from mfjax import render
     from mfjax.control import episode
     from mfjax.control.closed_loop import LoopConfig
     from mfjax.sim import stretch_kernel
@@ -484,17 +497,9 @@ def main(argv=None) -> int:
             for b, g in enumerate(chunk[:n_real]):
                 ref = None if oracle_finals is None else oracle_finals[g.name]
                 r = episode.score(category, g, out["final"][b], ref)
-                # Where a fold falls short: the area ratio after each stage (its settle
-                # included), the plans each stage ran (max_replans a round: the cap) and
-                # its grasp rounds.
-                per = config.frames_per_stage
-                stage_ends = out["frames"][b, per - 1::per, :g.num_vertices]
                 r.update(garment=g.name, category=category, table=tag, instruction=instruction,
                          task_ids=stages.task_ids, seconds=round(time.time() - t_run, 2),
-                         stage_area_ratio=[float(metrics.area_ratio(g.vertices, x))
-                                           for x in stage_ends],
-                         plans_per_stage=out["trace"].plans_used[b].tolist(),
-                         grasp_rounds_per_stage=out["trace"].rounds_used[b].tolist())
+                         **stage_diagnostics(g, out, b, config))
                 arm = out["trace"].arm
                 if arm is not None:
                     r.update(arm_unreachable=int(arm.unreachable[b].sum()),
