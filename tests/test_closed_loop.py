@@ -11,6 +11,7 @@ from loop_models import LOOP, N, garments, planner, stages  # noqa: F401 (module
 from mfjax import sim
 from mfjax.control import episode
 from mfjax.folding import FoldTiming
+from mfjax.models import trajectory_cvae
 
 
 @pytest.fixture(scope="module")
@@ -95,6 +96,14 @@ def test_regrasps_grasp_again_only_while_the_plan_still_moves(planner, garments,
     fn = episode._loop_fn(tuple(stages.grippers), episode._program_config(cfg))
     assert fn._cache_size() == 1
     plans = batch_run["trace"].plans_used[:, 0]
+    assert np.isnan(batch_run["trace"].check_motion).all()  # no check without regrasps
+
+    def check_motion(points):
+        tr = trajectory_cvae.sample_trajectory(planner.cvae_params, planner.cvae_config,
+                                               jax.numpy.asarray(points),
+                                               jax.numpy.asarray(stages.embeddings[0]),
+                                               jax.random.PRNGKey(0), z_scale=0.0)
+        return float(np.max(np.linalg.norm(np.asarray(tr[-1] - tr[0]), axis=-1)))
     for name, out in runs.items():
         tr = out["trace"]
         assert out["frames"].shape[1] == 2 * per
@@ -106,6 +115,12 @@ def test_regrasps_grasp_again_only_while_the_plan_still_moves(planner, garments,
             # The first round is the one-round loop's.
             np.testing.assert_allclose(fr[:per], batch_run["frames"][b, :, :v], atol=2e-4)
             second = tr.contact_valid[b, 0, LOOP.max_replans]
+            # LoopTrace.check_motion: the check after the stage's last round, a fresh z = 0
+            # plan's farthest motion from what the loop then observed (recomputed here
+            # outside the loop's while_loop; under vmap the frozen garment keeps its own).
+            seen = fr[(2 if again else 1) * per - 1][episode.observation_ids(v, N, b)]
+            np.testing.assert_allclose(tr.check_motion[b, 0], check_motion(seen), rtol=1e-3,
+                                       atol=1e-5)
             if not again:
                 np.testing.assert_array_equal(fr[per:], np.broadcast_to(fr[per - 1], fr[per:].shape))
                 assert tr.plans_used[b, 0] == plans[b] and not second.any(), name

@@ -83,8 +83,15 @@ class LoopConfig:
       held-out and two zero-shot cells.
     settle_frames: frames after each release. Session 35 (validation draw, seed 4321, 32
       held-out pants, resolution 2000, CPU): 12 instead of 6 lowered pants from 0.84 to
-      0.72 (four more shorts lost, none gained).
-    steps_per_frame: simulator steps per dataset frame (as in the dataset: 6).
+      0.72 (four more shorts lost, none gained). Session 43 (the plan-following shipped
+      loop, one H200, 64 held-out pants of the validation draw, same process): 12 folded
+      60 against 61 (1 gained, 2 lost).
+    steps_per_frame: simulator steps per dataset frame (as in the dataset: 6). Slower
+      execution folded more of the smallest zero-shot shorts on the CPU (session 42: 12
+      steps 6 of 11, 9 steps 4, against 1), but lost on the GPU's whole cells (session 43,
+      one H200, 64 pants a cell, against the shipped loop in the same process: 12 steps
+      gained 13 and lost 22 over three zero-shot draws and one held-out draw, and folded 3
+      of those 11 shorts against the shipped loop's 5 there).
     mode: "full"; "next_step" (plan only the next frame); "no_contact" (random contacts
       among the most-moving points: the paper's w/o MF); "open_loop" (plan once per stage).
     num_samples: contact-ensemble size. 320 instead of 160 folded session 35's validation
@@ -346,6 +353,10 @@ class LoopTrace:
       grasp rounds).
     rounds_used: int32 [S], grasp rounds each stage ran (1 without `LoopConfig.regrasps`;
       the frames of rounds not run hold the stage's final state).
+    check_motion: float32 [S], metres: the regrasp check after each stage's last round,
+      the farthest any point moves in a fresh (z = 0) plan from what the loop then
+      observed; a stage ran another round while this exceeded the threshold. NaN without
+      `LoopConfig.regrasps` (no check runs).
     error_bits: int32, the simulator's error bits.
     arm: `robot.ArmTrace` with robot="arm", else None.
     camera: `perception.CameraTrace` with observe="camera", else None.
@@ -359,6 +370,7 @@ class LoopTrace:
     plans_used: jax.Array
     error_bits: jax.Array
     rounds_used: jax.Array
+    check_motion: jax.Array
     arm: Any = None
     camera: Any = None
     plans: Any = None
@@ -695,7 +707,8 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
 
         if not config.regrasps:
             state, q_arm, out = run_round(state, k_stage, q_arm)
-            return (state, key, q_arm), {**out, "rounds": jnp.asarray(1, jnp.int32)}
+            return (state, key, q_arm), {**out, "rounds": jnp.asarray(1, jnp.int32),
+                                         "check_motion": jnp.asarray(jnp.nan, jnp.float32)}
         state, q_arm, out = regrasp_rounds(run_round, state, k_stage, q_arm, emb)
         return (state, key, q_arm), out
 
@@ -713,11 +726,11 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
         buf = jax.tree.map(lambda a: jnp.zeros((rounds,) + a.shape, a.dtype), shapes)
 
         def again(c):
-            j, _, _, need, _ = c
+            j, _, _, need, _, _ = c
             return need & (j < rounds)
 
         def one_round(c):
-            j, st, q, _, buf = c
+            j, st, q, _, _, buf = c
             k_round = jax.lax.cond(j == 0, lambda: k_stage,
                                    lambda: jax.random.fold_in(k_stage, j))
             st, q, o = run_round(st, k_round, q)
@@ -725,11 +738,14 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
             k_check = jax.random.fold_in(k_round, rounds + 1)
             # (the retreated arms may still hide some of the garment from the camera)
             pts = camera_cloud(st, q, k_check)[0] if camera_mode else st.positions[point_ids]
-            need = plan_motion(_plan(planner, pts, emb, k_check)) > regrasp_above
-            return j + 1, st, q, need, buf
+            motion = plan_motion(_plan(planner, pts, emb, k_check))
+            return j + 1, st, q, motion > regrasp_above, motion, buf
 
-        j, state, q_arm, _, buf = jax.lax.while_loop(
-            again, one_round, (jnp.asarray(0, jnp.int32), state, q_arm, jnp.asarray(True), buf))
+        # (under vmap a garment whose rounds are over keeps its carry, so `motion` stays
+        # its own last round's check)
+        j, state, q_arm, _, motion, buf = jax.lax.while_loop(
+            again, one_round, (jnp.asarray(0, jnp.int32), state, q_arm, jnp.asarray(True),
+                               jnp.asarray(jnp.nan, jnp.float32), buf))
         ran = jnp.arange(rounds) < j
 
         def hold(a):
@@ -742,6 +758,7 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
         # Buffers of rounds not run stay zero: their contacts invalid, their counts 0.
         out = dict(frames=merge(hold(buf["frames"])), contacts=merge(buf["contacts"]),
                    valid=merge(buf["valid"]), used=jnp.sum(buf["used"]), rounds=j,
+                   check_motion=motion,
                    plan=buf["plan"][0] if config.record_plans else None)
         if camera_mode:
             out["camera"] = jax.tree.map(merge, buf["camera"])
@@ -783,6 +800,6 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
     trace = LoopTrace(frames=per_stage_frames(out["frames"]),
                       contacts=out["contacts"], contact_valid=out["valid"],
                       plans_used=out["used"], error_bits=state.error_bits,
-                      rounds_used=out["rounds"],
+                      rounds_used=out["rounds"], check_motion=out["check_motion"],
                       arm=arm_trace, camera=cam_trace, plans=out["plan"])
     return state, trace
