@@ -46,6 +46,8 @@ def parse_args(argv=None):
     p.add_argument("--compile-cache", metavar="DIR",
                    help="persistent XLA compilation cache directory (reused across runs; "
                         "the first call's time then shows what compilation a rerun skips)")
+    from experiments.gen_data import add_deterministic_flag
+    add_deterministic_flag(p)
     p.add_argument("--profile", metavar="DIR",
                    help="also trace one more call with jax.profiler into DIR and add its "
                         "device time and top kernels to the line")
@@ -54,8 +56,9 @@ def parse_args(argv=None):
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    from experiments.gen_data import use_compile_cache, use_deterministic_ops
+    use_deterministic_ops(args.deterministic)
     import jax
-    from experiments.gen_data import use_compile_cache
     use_compile_cache(args.compile_cache)
     from mfjax.control import episode
     from mfjax.control.closed_loop import LoopConfig
@@ -113,7 +116,8 @@ def main(argv=None) -> int:
                 "seconds_per_garment": round(sec / b, 3),
                 "garments_per_min": round(60.0 * b / sec, 1), "regrasps": config.regrasps,
                 "loop_overrides": dict(over),
-                "stretch_solver": sim_params.stretch_solver, "stretch_kernel": kernel}
+                "stretch_solver": sim_params.stretch_solver, "stretch_kernel": kernel,
+                "deterministic": args.deterministic}
         if args.oracle:
             t0 = time.perf_counter()
             episode.run_oracle(garments, task_ids)

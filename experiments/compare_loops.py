@@ -13,6 +13,9 @@ calls) differ garment by garment (session 42, H200: no final state of 64 alike, 
 successes of 64 flipped), while loops run in one process repeat their folds (63 of 64
 final states alike between two loops whose difference never came into play). A
 comparison across processes therefore carries that noise; this one does not.
+`--deterministic` asks XLA for deterministic GPU kernels, after which two processes agree
+too (session 43, H200: 32 of 32 final states alike, against 0 of 32 without; the loop ran
+about 2.5x slower).
 
 `--length-range LO,HI` keeps the drawn garments of a length in [LO, HI) metres. A garment's
 key and observed points follow its row among those kept, so it folds otherwise than in the
@@ -20,8 +23,8 @@ whole draw's run; every loop of the run still folds it alike.
 
 Writes DIR/episodes.jsonl (one row per garment and loop: metrics, subtype, length, per
 stage the area ratio, plans, grasp rounds and the regrasp check's plan motion after the
-stage, recomputed from the stage's last frame at the observed vertex ids: the loop's own
-check for a loop that observes vertices, not a camera) and DIR/compare.md / compare.csv (one row per loop).
+stage's last round, `LoopTrace.check_motion`, null for a loop without regrasps) and
+DIR/compare.md / compare.csv (one row per loop).
 """
 
 from __future__ import annotations
@@ -64,6 +67,8 @@ def parse_args(argv=None):
     p.add_argument("--contact")
     p.add_argument("--embeddings", help=".npz of precomputed text embeddings")
     p.add_argument("--compile-cache", metavar="DIR")
+    from experiments.gen_data import add_deterministic_flag
+    add_deterministic_flag(p)
     return p.parse_args(argv)
 
 
@@ -135,21 +140,6 @@ def paired_summary(reference: dict, rows: dict) -> dict:
                 gained_garments=gained, lost_garments=lost)
 
 
-def _check_motion_fn(planner):
-    """jit fn(params, points [B, N, 3], embedding [D]) -> [B]: the farthest any point
-    moves in the CVAE's z = 0 plan from `points` (the loop's regrasp check; its plans are
-    z = 0 too, so the key does not matter)."""
-    import jax
-    import jax.numpy as jnp
-    from mfjax.models import trajectory_cvae
-
-    def one(params, x, e):
-        tr = trajectory_cvae.sample_trajectory(params, planner.cvae_config, x, e,
-                                               jax.random.PRNGKey(0), z_scale=0.0)
-        return jnp.max(jnp.linalg.norm(tr[-1] - tr[0], axis=-1))
-    return jax.jit(jax.vmap(one, in_axes=(None, 0, None)))
-
-
 def main(argv=None) -> int:
     args = parse_args(argv)
     if args.garments < 1 or args.batch < 1:
@@ -167,10 +157,10 @@ def main(argv=None) -> int:
             loops[name] = kw
     except ValueError as e:
         raise SystemExit(f"compare_loops: {e}")
-    from experiments import evaluate as ev
-    from experiments.gen_data import use_compile_cache
+    from experiments.gen_data import use_compile_cache, use_deterministic_ops
+    use_deterministic_ops(args.deterministic)
     use_compile_cache(args.compile_cache)
-    import jax.numpy as jnp
+    from experiments import evaluate as ev
     import numpy as np
     from tqdm import tqdm
     from mfjax.control import episode
@@ -195,32 +185,26 @@ def main(argv=None) -> int:
         encoder = EmbeddingTable(args.embeddings)
     tasks = list(stages_for(args.category))
     stages = episode.stages_from_tasks(tasks, encoder)
-    check_motion = _check_motion_fn(planner)
     os.makedirs(args.out, exist_ok=True)
     episodes = open(os.path.join(args.out, "episodes.jsonl"), "w", buffering=1)
     by_loop = {}
     bar = tqdm(total=len(loops) * len(garments), desc="garments folded", unit="garment")
     for name, kw in loops.items():
         config = LoopConfig(**kw).validate()
-        per = config.frames_per_stage
         rows, t0 = {}, time.time()
         for s, chunk, n_real in ev.batches(garments, args):
             out = episode.run_closed_loop(planner, chunk, stages, seed=args.seed + s,
                                           config=config, sim_params=ev.sim_params(args),
                                           round_to=ev.round_to(args))
-            # What the regrasp check saw after each stage's last round: its plan's reach.
-            ends = out["frames"][:, per - 1::per]  # [B, S, V, 3], each stage's last frame
-            seen = np.take_along_axis(ends, out["point_ids"][:, None, :, None], axis=2)
-            checks = np.stack([np.asarray(check_motion(
-                planner.cvae_params, jnp.asarray(seen[:, k]), jnp.asarray(stages.embeddings[k])))
-                for k in range(len(tasks))], axis=1)
+            checks = np.asarray(out["trace"].check_motion)  # [B, S], NaN: no check ran
             for b, g in enumerate(chunk[:n_real]):
                 r = episode.score(args.category, g, out["final"][b])
                 r.update(loop=name, fields=kw, garment=g.name, category=args.category,
                          garment_set=args.garment_set, seed=args.seed,
                          subtype=g.params.get("subtype") if isinstance(g.params, dict) else None,
                          length=garment_length(g), **ev.stage_diagnostics(g, out, b, config),
-                         check_motion_per_stage=[float(m) for m in checks[b]])
+                         check_motion_per_stage=[None if math.isnan(m) else float(m)
+                                                 for m in checks[b]])
                 episodes.write(json.dumps(r) + "\n")
                 rows[g.name] = r
             bar.update(n_real)

@@ -159,6 +159,8 @@ def parse_args(argv=None):
     p.add_argument("--compile-cache", metavar="DIR",
                    help="persistent XLA compilation cache directory: a rerun (or another "
                         "table's run) of the same loops skips their compilation")
+    from experiments.gen_data import add_deterministic_flag
+    add_deterministic_flag(p)
     p.add_argument("--stretch-kernel", choices=STRETCH_KERNELS, default="xla",
                    help="SimParams.stretch_kernel of every fold (loop and oracle): XLA passes "
                         "(xla, the default: they compile faster on a GPU, where compilation "
@@ -436,7 +438,8 @@ def main(argv=None) -> int:
         raise SystemExit("evaluate: --zero-shot-only runs Table I's zero-shot rows alone and "
                          "excludes --ablations-only, --arm-only, --stages-only, --ablations "
                          "and --no-zero-shot")
-    from experiments.gen_data import use_compile_cache
+    from experiments.gen_data import use_compile_cache, use_deterministic_ops
+    use_deterministic_ops(args.deterministic)
     use_compile_cache(args.compile_cache)
     from mfjax import render
     from mfjax.control import episode

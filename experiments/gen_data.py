@@ -100,6 +100,41 @@ def use_compile_cache(path: str | None) -> None:
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
 
+DETERMINISTIC_OPS_FLAG = "--xla_gpu_deterministic_ops=true"
+
+
+def use_deterministic_ops(on: bool) -> None:
+    """With `on`, asks XLA for deterministic GPU kernels (`--xla_gpu_deterministic_ops`,
+    added to XLA_FLAGS), so that two processes of one program give the same numbers. On a
+    GPU the closed loop otherwise differs between processes garment by garment (session
+    43, H200, one loop on 32 zero-shot pants in two processes: 0 of 32 final states alike
+    and 24 against 23 folded; with the flag 32 of 32 alike), at a cost: that loop ran about
+    2.5x slower. The CPU is deterministic either way. XLA reads its flags when JAX starts
+    its backend, so this must run before the first computation."""
+    if not on:
+        return
+    try:
+        from jax._src import xla_bridge
+        started = xla_bridge.backends_are_initialized()
+    except (ImportError, AttributeError):  # (a private API: if it moves, skip the check)
+        started = False
+    if started:
+        raise RuntimeError("deterministic GPU ops must be asked for before JAX's first "
+                           "computation (XLA reads XLA_FLAGS once, when its backend starts); "
+                           f"set XLA_FLAGS={DETERMINISTIC_OPS_FLAG} instead")
+    flags = os.environ.get("XLA_FLAGS", "").split()
+    if DETERMINISTIC_OPS_FLAG not in flags:
+        os.environ["XLA_FLAGS"] = " ".join(flags + [DETERMINISTIC_OPS_FLAG])
+
+
+def add_deterministic_flag(p) -> None:
+    """--deterministic (see `use_deterministic_ops`)."""
+    p.add_argument("--deterministic", action="store_true",
+                   help="deterministic GPU kernels (XLA --xla_gpu_deterministic_ops): two "
+                        "processes then give the same numbers, at about 2.5x the closed "
+                        "loop's GPU time; the CPU is deterministic without it")
+
+
 def parse_garments(args) -> dict:
     """Garments per category from --garments, or --categories and --garments-per-category."""
     from mfjax.folding.generate import PAPER_GARMENTS

@@ -78,3 +78,34 @@ def test_compile_cache_flag_keeps_compilations_on_disk(tmp_path):
   cache = tmp_path / "xla"
   subprocess.run([sys.executable, "-c", code, str(cache)], check=True, capture_output=True)
   assert any(cache.iterdir()), "no compilation was written to the cache directory"
+
+
+def test_deterministic_flag_asks_xla_for_deterministic_gpu_ops():
+  """`--deterministic` (bench_fold, evaluate, compare_loops): XLA_FLAGS gains the flag
+  once, keeps what it held, and JAX starts with it. In a subprocess, because XLA reads its
+  flags when the backend starts; here, where it has started, the call is refused."""
+  import os
+  import subprocess
+  import sys
+  from experiments import bench_fold, compare_loops, evaluate
+  from experiments.gen_data import DETERMINISTIC_OPS_FLAG, use_deterministic_ops
+  assert bench_fold.parse_args(["--deterministic"]).deterministic
+  assert not bench_fold.parse_args([]).deterministic
+  assert evaluate.parse_args(["--out", "o", "--deterministic"]).deterministic
+  assert compare_loops.parse_args(["--out", "o", "--category", "pants", "--deterministic"]).deterministic
+  import jax.numpy as jnp
+  jnp.ones(1).block_until_ready()  # the backend has started in this process
+  before = os.environ.get("XLA_FLAGS")
+  use_deterministic_ops(False)  # off: nothing asked, nothing refused
+  assert os.environ.get("XLA_FLAGS") == before
+  with pytest.raises(RuntimeError, match="before JAX's first computation"):
+    use_deterministic_ops(True)
+  assert os.environ.get("XLA_FLAGS") == before
+  code = ("import os; from experiments.gen_data import use_deterministic_ops; "
+          "use_deterministic_ops(True); use_deterministic_ops(True); import jax.numpy as jnp; "
+          "print(float(jnp.arange(4.0).sum())); print(os.environ['XLA_FLAGS'])")
+  env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=1"}
+  out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True,
+                       text=True, env=env).stdout.splitlines()
+  assert out[0] == "6.0"
+  assert out[1].split() == ["--xla_force_host_platform_device_count=1", DETERMINISTIC_OPS_FLAG]
