@@ -67,6 +67,7 @@ def main(argv=None) -> int:
 
     from mfjax.control import episode
     from mfjax.dataset.writer import ShardWriter
+    from mfjax.control.cli import shipped_loop_fields
     from mfjax.garments import sample_garments
     from mfjax.training.cvae import EmbeddingTable
 
@@ -77,7 +78,8 @@ def main(argv=None) -> int:
               "seed": args.seed, "task_ids": list(tasks), "stage": stage,
               "resolution": args.resolution, "batch": args.batch, "cvae": args.cvae or "shipped",
               "contact": args.contact or "shipped", "keep_failed": bool(args.keep_failed),
-              "num_points": planner.cvae_config.num_points}
+              "num_points": planner.cvae_config.num_points,
+              "loop_overrides": shipped_loop_fields()}
     writer = ShardWriter(args.out, config)
     shards = range(0, args.garments, args.batch)
     t0 = time.time()

@@ -108,3 +108,27 @@ def test_bad_input_is_refused(setup):
         gen_dagger.main(["--out", "/nonexistent", "--category", "skirt"])
     with pytest.raises(SystemExit, match="--stage must be in"):
         gen_dagger.main(["--out", "/nonexistent", "--category", "no-sleeve"])
+
+
+def test_the_default_loop_is_the_shipped_one(setup, monkeypatch):
+    """Without `config`, the loop whose states are relabelled is `experiments.fold`'s
+    (LoopConfig with the shipped fields), not LoopConfig's defaults. The loop call is
+    intercepted once it has been handed its config (the full loop is too slow to compile
+    here)."""
+    from mfjax.control import cli
+    from mfjax.control.closed_loop import LoopConfig
+    planner, garments, _ = setup
+    seen = {}
+
+    class Handed(Exception):
+        pass
+
+    def intercept(*args, config=None, **kw):
+        seen["config"] = config
+        raise Handed
+
+    monkeypatch.setattr(episode, "run_closed_loop", intercept)
+    with pytest.raises(Handed):
+        dagger.relabel_stage(planner, garments, 1, seed=0, encoder=HashEncoder())
+    assert seen["config"] == LoopConfig(**cli.shipped_loop_fields())
+    assert seen["config"] != LoopConfig()

@@ -39,7 +39,8 @@ def relabel_stage(planner, garments: Sequence, stage: int, seed: int,
       stage: index (>= 1) of the stage the oracle folds, in the category's sequence.
       seed: the loop's seed (observation ids and keys, as `episode.run_closed_loop`).
       order: the stage sequence (`language.stages_for`'s `order`); default the category's.
-      config: `LoopConfig` of the loop (default LoopConfig()).
+      config: `LoopConfig` of the loop (default the shipped loop's: `LoopConfig` with
+        `cli.shipped_loop_fields`, as `experiments.fold` folds).
       encoder: text encoder for the loop's stage embeddings (default the sentence encoder).
       round_to: capacity rounding of the batch (`sim.build_batch`).
     Returns dict: `task_ids` (the whole sequence), `task_id` (the relabelled stage),
@@ -65,7 +66,9 @@ def relabel_stage(planner, garments: Sequence, stage: int, seed: int,
         raise ValueError(f"relabel_stage: stage must be in 1..{len(tasks) - 1} for the "
                          f"sequence {tasks} (stage 0 starts from the rest shape, which the "
                          f"generator already covers), got {stage}")
-    config = config or LoopConfig()
+    if config is None:
+        from mfjax.control.cli import shipped_loop_fields
+        config = LoopConfig(**shipped_loop_fields())
     lead = episode.stages_from_tasks(tasks[:stage], encoder or default_encoder())
     loop = episode.run_closed_loop(planner, garments, lead, seed=seed, config=config,
                                    round_to=round_to)
