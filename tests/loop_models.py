@@ -22,16 +22,17 @@ CVAE = tc.CVAEConfig(num_points=N, text_dim=8, lang_dim=16, latent_dim=8, d_mode
 CONTACT = cc.tiny_config(N)
 
 
-def moving_planner(advance: float, lift: float) -> Planner:
+def moving_planner(advance: float, lift: float, rise: float = 0.0) -> Planner:
     """Random-weight models whose plan moves every point along one smooth path.
 
     The CVAE's output layer starts at zero (no planned motion, so no contact and no
     grasp); its bias alone makes every point advance `advance` in y and rise up to `lift`
-    on the way (normalised units), so selection and grippers have a motion to act on.
+    on the way (normalised units), so selection and grippers have a motion to act on;
+    `rise` more in z at the end (the plan then ends above where it began).
     """
     cvae = tc.init_params(CVAE, jax.random.PRNGKey(0))
     f = np.arange(1, CVAE.num_frames, dtype=np.float32)[:, None] / (CVAE.num_frames - 1)
-    path = np.concatenate([0 * f, advance * f, lift * np.sin(np.pi * f)], axis=1)
+    path = np.concatenate([0 * f, advance * f, lift * np.sin(np.pi * f) + rise * f], axis=1)
     cvae["params"]["head_out"]["bias"] = jnp.asarray(path.reshape(-1))
     return Planner(cvae, cc.init_params(CONTACT, jax.random.PRNGKey(1), N), CVAE, CONTACT)
 

@@ -5,9 +5,10 @@ per run; tests/test_closed_loop.py has the loop's mechanics)."""
 import numpy as np
 import pytest
 
-from loop_models import LOOP, garments, planner, stages  # noqa: F401 (module fixtures)
+from loop_models import LOOP, garments, moving_planner, planner, stages  # noqa: F401 (module fixtures)
 from mfjax.control import episode
-from mfjax.control.closed_loop import LoopConfig
+from mfjax.control.closed_loop import PLACE_HEIGHT, LoopConfig
+from mfjax.folding.plans import PLACE_RADIUS
 
 
 @pytest.fixture(scope="module")
@@ -215,3 +216,54 @@ def test_uniform_pace_in_the_loop_executes_the_retimed_path(planner, garments, s
     for c in grasped:
         v = ids[np.argmin(np.linalg.norm(obs - c, axis=-1))]
         np.testing.assert_allclose(out["frames"][0, k - 1, v] - c, want, atol=5e-4)
+
+
+def test_place_frames_lower_the_grasps_onto_the_stack_before_the_release(garments, stages):
+    """place_frames=2, with a plan that ends 0.1 (normalised) above where it began: the
+    round's moves are the loop's without placing; then each grasped point comes down, its
+    xy kept, linearly over the two frames, to PLACE_HEIGHT above the highest point of the
+    round's first cloud within PLACE_RADIUS of its xy (or stays, if already lower); then
+    the release and the settle."""
+    k = 2
+    # (a short advance keeps the grasps within PLACE_RADIUS of the test's sparse cloud,
+    # so that some grasp comes down onto cloth, not the table)
+    high = moving_planner(advance=0.1, lift=0.1, rise=0.1)
+    cfg = LOOP.replace(place_frames=k, contact_direction=False)
+    assert cfg.frames_per_stage == LOOP.frames_per_stage + k
+    out = episode.run_closed_loop(high, garments[:1], stages, seed=0, config=cfg)
+    plain = episode.run_closed_loop(high, garments[:1], stages, seed=0,
+                                    config=cfg.replace(place_frames=0))
+    P = LOOP.max_replans * LOOP.replan_frames
+    np.testing.assert_allclose(out["frames"][0, :P], plain["frames"][0, :P], atol=2e-4)
+    ids = out["point_ids"][0]
+    tr = out["trace"]
+    _, state = episode.start_batch(garments[:1])
+    under = np.asarray(state.positions)[0][ids]
+    grasped = tr.contacts[0, 0, 0][tr.contact_valid[0, 0, 0]]
+    assert len(grasped) > 0
+    # A grasped point trails its gripper by the gripper's first step (it is grabbed at
+    # the step's start): the plan's frame-1 motion / steps_per_frame (as in the test above).
+    scale = np.max(np.linalg.norm(under - under.mean(0), axis=-1))
+    u = 1 / 20
+    trail = scale * np.array([0, 0.1 * u, 0.1 * np.sin(np.pi * u) + 0.1 * u]) / LOOP.steps_per_frame
+    lowered = on_cloth = 0
+    for c in grasped:
+        v = ids[np.argmin(np.linalg.norm(under - c, axis=-1))]
+        before = out["frames"][0, P - 1, v]
+        grip = before + trail
+        near = np.sum((under[:, :2] - grip[:2]) ** 2, axis=-1) < PLACE_RADIUS ** 2
+        top = max(0.0, under[near, 2].max(initial=0.0))
+        on_cloth += top > 0.0
+        z = min(grip[2], top + PLACE_HEIGHT)
+        for j in range(k):
+            want = before + [0.0, 0.0, (j + 1) / k * (z - grip[2])]
+            np.testing.assert_allclose(out["frames"][0, P + j, v], want, atol=5e-4)
+        lowered += grip[2] - z > 5e-3
+    assert lowered == len(grasped)  # the plan ends high: every grasp comes down
+    assert on_cloth  # and some onto the cloth that lay there
+    # Then released: the settle frames differ from a loop that released where it ended.
+    assert np.abs(out["final"][0] - plain["final"][0]).max() > 1e-3
+    with pytest.raises(ValueError, match="place_frames"):
+        LoopConfig(place_frames=2, robot="arm").validate()
+    with pytest.raises(ValueError, match="place_frames"):
+        LoopConfig(place_frames=-1).validate()

@@ -46,9 +46,9 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from mfjax import sim
+from mfjax import geometry, sim
 from mfjax.control import contact as contact_sel
-from mfjax.folding.plans import pinch_point
+from mfjax.folding.plans import PLACE_RADIUS, FoldTiming, pinch_point
 from mfjax.models import trajectory_cvae
 
 MODES = ("full", "next_step", "no_contact", "open_loop")
@@ -219,6 +219,17 @@ class LoopConfig:
       resolution 2000, the shipped loop, CPU): 1 of 11 folded as with the shipped loop's
       timing (one gained, one lost), where executing every frame in 9 or 12 simulator
       steps instead of 6 (`steps_per_frame`) folded 4 and 6. Off by default.
+    place_frames: frames, after a round's last plan and before its release, in which the
+      closed grippers come down to `PLACE_HEIGHT` above the stack that lay under them when
+      the round began (`place_grasps`), as the oracle places its grasps; 0 (the default):
+      release where the plan ended. Session 43 (the 11 zero-shot shorts under 0.34 m of
+      the validation draw, the shipped loop, CPU): while still held at the end of the
+      bottom-up round, 8 of the 11 met the success bounds; after the release and settle 1
+      did (the area ratio rose from 0.24-0.41 to 0.39-0.49). The grasped hem corners then
+      hung 0.1-5.4 cm above the stack that had lain under them (at 1.4-6.5 cm height; the
+      stack there 0-5.4 cm). Placing first did not keep those folds: 2 frames folded 2 of the
+      11 (2 gained, 1 lost), 4 frames 1 (1 gained, 1 lost), against the shipped loop in
+      the same process [CPU]. Off by default.
     record_plans: keep each stage's first plan (the CVAE's trajectory from the stage's
       first observation) in `LoopTrace.plans` (off by default: the trace stays small and
       the default loop compiles as before).
@@ -245,6 +256,7 @@ class LoopConfig:
     regrasp_length: float = struct.field(pytree_node=False, default=0.8)
     contact_direction: bool = struct.field(pytree_node=False, default=True)
     uniform_pace: bool = struct.field(pytree_node=False, default=False)
+    place_frames: int = struct.field(pytree_node=False, default=0)
 
     def validate(self) -> "LoopConfig":
         if self.mode not in MODES:
@@ -285,6 +297,12 @@ class LoopConfig:
             raise ValueError('LoopConfig.regrasps: a grasp round after the first observes and '
                              'plans again, which the open loop does not; set regrasps=0 with '
                              'mode="open_loop"')
+        if not isinstance(self.place_frames, int) or self.place_frames < 0:
+            raise ValueError(f"LoopConfig.place_frames must be an int >= 0, got {self.place_frames!r}")
+        if self.place_frames and (self.robot != "floating" or self.observe != "vertices"):
+            raise ValueError('LoopConfig.place_frames needs robot="floating" and '
+                             'observe="vertices" (it lowers the grippers themselves onto the '
+                             'observed stack)')
         if self.max_replans < 1 or self.settle_frames < 0 or self.steps_per_frame < 1:
             raise ValueError("max_replans >= 1, settle_frames >= 0, steps_per_frame >= 1")
         return self
@@ -306,8 +324,8 @@ class LoopConfig:
 
     @property
     def frames_per_round(self) -> int:
-        """Frames of one grasp round: its plans' segments, then the settle."""
-        return self.max_replans * self.replan_frames + self.settle_frames
+        """Frames of one grasp round: its plans' segments, the placing, then the settle."""
+        return self.max_replans * self.replan_frames + self.place_frames + self.settle_frames
 
     @property
     def frames_per_stage(self) -> int:
@@ -374,6 +392,9 @@ class LoopTrace:
     arm: Any = None
     camera: Any = None
     plans: Any = None
+
+
+PLACE_HEIGHT = FoldTiming().place_height  # m above the stack, as the oracle places
 
 
 def _segment_controls(start, waypoints, on, steps_per_frame: int):
@@ -535,6 +556,20 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
         """Metres: the farthest any point moves over a plan [M, N, 3]."""
         return jnp.max(jnp.linalg.norm(traj[-1] - traj[0], axis=-1))
 
+    def place_grasps(state, under):
+        """Lowers each closed gripper, over `place_frames` frames and still closed, to
+        `FoldTiming.place_height` above the highest observed point within `PLACE_RADIUS`
+        of its xy in `under` [N, 3] (the cloud when the round began, before the fold
+        covered that spot), as the oracle places its grasps; a gripper already lower stays.
+        Returns (state, frames [place_frames, V, 3])."""
+        pos = state.gripper_pos  # [2, 3]
+        top = jax.vmap(lambda p: geometry.stack_height(under, p[:2], PLACE_RADIUS))(pos)
+        end = pos.at[:, 2].set(jnp.minimum(pos[:, 2], top + PLACE_HEIGHT))
+        k = config.place_frames
+        blend = (jnp.arange(1, k + 1, dtype=jnp.float32) / k)[None, :, None]
+        way = pos[:, None, :] + blend * (end - pos)[:, None, :]  # [2, k, 3]
+        return sim.rollout(model, state, _segment_controls(pos, way, state.gripper_on, spf), spf)
+
     def run_stage(num_grippers, carry, stage_in):
         """One stage (plans, then release and settle). The stage's kind (`lower_half`,
         `stack_grasp`) is a traced flag, so consecutive stages of one gripper count are
@@ -665,6 +700,8 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
             """One grasp round: up to max_replans plans (a new grasp at the first), then
             release and settle. Returns (state, q_arm, per-round outputs)."""
             no_plan = jnp.zeros((planner.cvae_config.num_frames, point_ids.shape[0], 3), jnp.float32)
+            # (the stack the round's grasps will be placed on)
+            under = state.positions[point_ids] if config.place_frames else None
             init = (state, jnp.zeros(2, jnp.int32), jnp.zeros(2, bool), jnp.asarray(False),
                     no_plan, no_plan, jnp.asarray(0, jnp.int32), k_round,
                     {"q": q_arm} if arm_mode else {})
@@ -693,15 +730,17 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
                     unreachable=jnp.sum(stats.unreachable), colliding=jnp.sum(stats.colliding),
                     speed_limited=jnp.sum(stats.speed_limited), max_error=jnp.max(stats.max_error))
             else:
+                fr = fr.reshape((-1,) + fr.shape[2:])
+                if config.place_frames:
+                    state, placed = place_grasps(state, under)
+                    fr = jnp.concatenate([fr, placed], axis=0)
                 # Release and settle.
                 off = sim.Control(
                     gripper_pos=jnp.broadcast_to(state.gripper_pos, (config.settle_frames * spf, 2, 3)),
                     gripper_on=jnp.zeros((config.settle_frames * spf, 2), bool))
                 if config.settle_frames:
                     state, settle = sim.rollout(model, state, off, spf)
-                    fr = jnp.concatenate([fr.reshape((-1,) + fr.shape[2:]), settle], axis=0)
-                else:
-                    fr = fr.reshape((-1,) + fr.shape[2:])
+                    fr = jnp.concatenate([fr, settle], axis=0)
             out["frames"] = fr
             return state, q_arm, out
 

@@ -30,6 +30,7 @@ NUM_GRIPPERS = 2
 SIDE_FOLD_FRACTION = 0.28
 BOTTOM_BAND = 0.04   # m: the vertices this close to the lowest one form the bottom edge
 CORNER_INSET = 0.03  # m: bottom-up grasps this far in from the ends of the bottom edge
+PLACE_RADIUS = 0.03  # m: a grasp is placed on the highest cloth this close to its target's xy
 STACK_RADIUS = 0.025  # m: a grasp's stack is the cloth within this horizontal distance
 
 
@@ -215,7 +216,7 @@ def stage_controls(plan: FoldPlan, positions, timing: FoldTiming, dt: float):
     """
     T, M = timing.num_steps, timing.move_steps
     # Place on top of what is at the target, a little above it.
-    place_z = jax.vmap(lambda p: geometry.stack_height(positions, p[:2], 0.03))(plan.targets)
+    place_z = jax.vmap(lambda p: geometry.stack_height(positions, p[:2], PLACE_RADIUS))(plan.targets)
     targets = plan.targets.at[:, 2].set(place_z + timing.place_height)
     paths = jax.vmap(
         lambda a, b: arc_path(a, b, T, M, timing.speed, timing.lift_ratio, dt)
