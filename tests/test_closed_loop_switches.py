@@ -263,6 +263,22 @@ def test_place_frames_lower_the_grasps_onto_the_stack_before_the_release(garment
     assert on_cloth  # and some onto the cloth that lay there
     # Then released: the settle frames differ from a loop that released where it ended.
     assert np.abs(out["final"][0] - plain["final"][0]).max() > 1e-3
+    # release_ease=0.5: the placing also takes back half of each grasp's horizontal
+    # travel since it grasped (from the contact point; the gripper's first step trails).
+    eased = episode.run_closed_loop(high, garments[:1], stages, seed=0,
+                                    config=cfg.replace(release_ease=0.5))
+    np.testing.assert_allclose(eased["frames"][0, :P], out["frames"][0, :P], atol=2e-4)
+    for c in grasped:
+        v = ids[np.argmin(np.linalg.norm(under - c, axis=-1))]
+        before = eased["frames"][0, P - 1, v]
+        grip = before + trail
+        xy = grip[:2] - 0.5 * (grip[:2] - c[:2])
+        assert np.linalg.norm(grip[:2] - xy) > 5e-3  # the ease moves it
+        np.testing.assert_allclose(eased["frames"][0, P + k - 1, v, :2], before[:2] + xy - grip[:2],
+                                   atol=5e-4)
+    for bad in (dict(release_ease=0.2), dict(place_frames=2, release_ease=1.0)):
+        with pytest.raises(ValueError, match="release_ease"):
+            LoopConfig(**bad).validate()
     with pytest.raises(ValueError, match="place_frames"):
         LoopConfig(place_frames=2, robot="arm").validate()
     with pytest.raises(ValueError, match="place_frames"):

@@ -230,6 +230,12 @@ class LoopConfig:
       stack there 0-5.4 cm). Placing first did not keep those folds: 2 frames folded 2 of the
       11 (2 gained, 1 lost), 4 frames 1 (1 gained, 1 lost), against the shipped loop in
       the same process [CPU]. Off by default.
+    release_ease: with `place_frames`, the fraction of each gripper's horizontal travel
+      since its grasp that the placing takes back before the release (0, the default:
+      none). Session 43 (the 11 shorts above, still held): near the grasped hem corners
+      the cloth was stretched (the 99th percentile of the edge strain 0.06-0.63, the
+      largest edge 1.3-2.4 times its rest length), the corners mostly carried 0-6 cm past
+      the waist, and at the release the stretched flap sprang back or slid on.
     record_plans: keep each stage's first plan (the CVAE's trajectory from the stage's
       first observation) in `LoopTrace.plans` (off by default: the trace stays small and
       the default loop compiles as before).
@@ -257,6 +263,7 @@ class LoopConfig:
     contact_direction: bool = struct.field(pytree_node=False, default=True)
     uniform_pace: bool = struct.field(pytree_node=False, default=False)
     place_frames: int = struct.field(pytree_node=False, default=0)
+    release_ease: float = struct.field(pytree_node=False, default=0.0)
 
     def validate(self) -> "LoopConfig":
         if self.mode not in MODES:
@@ -303,6 +310,11 @@ class LoopConfig:
             raise ValueError('LoopConfig.place_frames needs robot="floating" and '
                              'observe="vertices" (it lowers the grippers themselves onto the '
                              'observed stack)')
+        if not 0.0 <= self.release_ease < 1.0:
+            raise ValueError(f"LoopConfig.release_ease must be in [0, 1), got {self.release_ease}")
+        if self.release_ease and not self.place_frames:
+            raise ValueError("LoopConfig.release_ease needs place_frames >= 1 (the frames in "
+                             "which the grippers ease back before the release)")
         if self.max_replans < 1 or self.settle_frames < 0 or self.steps_per_frame < 1:
             raise ValueError("max_replans >= 1, settle_frames >= 0, steps_per_frame >= 1")
         return self
@@ -556,15 +568,17 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
         """Metres: the farthest any point moves over a plan [M, N, 3]."""
         return jnp.max(jnp.linalg.norm(traj[-1] - traj[0], axis=-1))
 
-    def place_grasps(state, under):
-        """Lowers each closed gripper, over `place_frames` frames and still closed, to
-        `FoldTiming.place_height` above the highest observed point within `PLACE_RADIUS`
-        of its xy in `under` [N, 3] (the cloud when the round began, before the fold
-        covered that spot), as the oracle places its grasps; a gripper already lower stays.
-        Returns (state, frames [place_frames, V, 3])."""
+    def place_grasps(state, under, grasped_at):
+        """Moves each closed gripper, over `place_frames` frames and still closed, back
+        by `release_ease` of its horizontal travel since `grasped_at` [2, 3] (where the
+        round grasped), and down to `FoldTiming.place_height` above the highest observed
+        point within `PLACE_RADIUS` of that xy in `under` [N, 3] (the cloud when the round
+        began, before the fold covered that spot), as the oracle places its grasps; a
+        gripper already lower keeps its height. Returns (state, frames [place_frames, V, 3])."""
         pos = state.gripper_pos  # [2, 3]
-        top = jax.vmap(lambda p: geometry.stack_height(under, p[:2], PLACE_RADIUS))(pos)
-        end = pos.at[:, 2].set(jnp.minimum(pos[:, 2], top + PLACE_HEIGHT))
+        xy = pos[:, :2] - config.release_ease * (pos[:, :2] - grasped_at[:, :2])
+        top = jax.vmap(lambda p: geometry.stack_height(under, p, PLACE_RADIUS))(xy)
+        end = jnp.concatenate([xy, jnp.minimum(pos[:, 2], top + PLACE_HEIGHT)[:, None]], axis=1)
         k = config.place_frames
         blend = (jnp.arange(1, k + 1, dtype=jnp.float32) / k)[None, :, None]
         way = pos[:, None, :] + blend * (end - pos)[:, None, :]  # [2, k, 3]
@@ -732,7 +746,7 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
             else:
                 fr = fr.reshape((-1,) + fr.shape[2:])
                 if config.place_frames:
-                    state, placed = place_grasps(state, under)
+                    state, placed = place_grasps(state, under, cpos[0])
                     fr = jnp.concatenate([fr, placed], axis=0)
                 # Release and settle.
                 off = sim.Control(
