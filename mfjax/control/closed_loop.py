@@ -235,7 +235,9 @@ class LoopConfig:
       none). Session 43 (the 11 shorts above, still held): near the grasped hem corners
       the cloth was stretched (the 99th percentile of the edge strain 0.06-0.63, the
       largest edge 1.3-2.4 times its rest length), the corners mostly carried 0-6 cm past
-      the waist, and at the release the stretched flap sprang back or slid on.
+      the waist, and at the release the stretched flap sprang back or slid on. Taking back
+      0.1 or 0.2 of the travel (with 2 placing frames) folded 3 and 2 of the 11 (3 gained
+      and 1 lost; 2 and 1), against the shipped loop's 1 in the same process [CPU].
     record_plans: keep each stage's first plan (the CVAE's trajectory from the stage's
       first observation) in `LoopTrace.plans` (off by default: the trace stays small and
       the default loop compiles as before).
