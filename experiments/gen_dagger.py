@@ -66,8 +66,8 @@ def main(argv=None) -> int:
         raise SystemExit(f"gen_dagger: {e}")
 
     from mfjax.control import episode
-    from mfjax.dataset.writer import ShardWriter
     from mfjax.control.cli import shipped_loop_fields
+    from mfjax.dataset.writer import ShardWriter
     from mfjax.garments import sample_garments
     from mfjax.training.cvae import EmbeddingTable
 
