@@ -283,3 +283,43 @@ def test_place_frames_lower_the_grasps_onto_the_stack_before_the_release(garment
         LoopConfig(place_frames=2, robot="arm").validate()
     with pytest.raises(ValueError, match="place_frames"):
         LoopConfig(place_frames=-1).validate()
+
+
+def test_target_inset_keeps_the_grasps_over_the_garment(garments, stages):
+    """target_inset: every waypoint stays inside the xy box of the round's first cloud, the
+    inset in from its edges. A planner that carries the grasps down (-y), past where the
+    box ends when the inset puts its lower edge 2 cm above the lower grasp's reach: with
+    it that grasp stops at the edge (less its first step's trail), neither grasp passes
+    it, and their x is as without it."""
+    down = moving_planner(advance=-0.2, lift=0.1)
+    free_cfg = LOOP.replace(contact_direction=False)
+    free = episode.run_closed_loop(down, garments[:1], stages, seed=0, config=free_cfg)
+    P = LOOP.max_replans * LOOP.replan_frames
+    ids = free["point_ids"][0]
+    _, state = episode.start_batch(garments[:1])
+    obs = np.asarray(state.positions)[0][ids]
+    tr = free["trace"]
+    grasped = tr.contacts[0, 0, 0][tr.contact_valid[0, 0, 0]]
+    assert len(grasped) > 0
+    verts = [ids[np.argmin(np.linalg.norm(obs - c, axis=-1))] for c in grasped]
+    reach = min(free["frames"][0, P - 1, v, 1] for v in verts)
+    lo_y = reach + 0.02
+    inset = float(lo_y - obs[:, 1].min())
+    assert 0.0 < inset < 0.5 * np.ptp(obs[:, 1])
+    out = episode.run_closed_loop(down, garments[:1], stages, seed=0,
+                                  config=free_cfg.replace(target_inset=inset))
+    scale = np.max(np.linalg.norm(obs - obs.mean(0), axis=-1))
+    trail_y = -scale * 0.2 * (1 / 20) / LOOP.steps_per_frame  # (the first step's, in y)
+    stopped = 0
+    for v in verts:
+        y = out["frames"][0, :P, v, 1]
+        assert y.min() >= lo_y - 5e-4, (y.min(), lo_y)
+        np.testing.assert_allclose(out["frames"][0, :P, v, 0], free["frames"][0, :P, v, 0], atol=5e-4)
+        if free["frames"][0, P - 1, v, 1] < lo_y - 1e-2:  # it would have gone past
+            np.testing.assert_allclose(y[-1], lo_y - trail_y, atol=1e-3)
+            stopped += 1
+    assert stopped  # the lower grasp did
+    with pytest.raises(ValueError, match="target_inset"):
+        LoopConfig(target_inset=-0.01).validate()
+    with pytest.raises(ValueError, match="target_inset"):
+        LoopConfig(target_inset=0.01, observe="camera").validate()

@@ -238,6 +238,10 @@ class LoopConfig:
       the waist, and at the release the stretched flap sprang back or slid on. Taking back
       0.1 or 0.2 of the travel (with 2 placing frames) folded 3 and 2 of the 11 (3 gained
       and 1 lost; 2 and 1), against the shipped loop's 1 in the same process [CPU].
+    target_inset: metres, or None (the default: off). Every waypoint of a grasp round is
+      kept (in xy) inside the box of the cloud observed when the round began, this far in
+      from its edges, so that no grasp is carried past the garment's edge (the smallest
+      shorts' hem corners above went 0-6 cm past the waist).
     record_plans: keep each stage's first plan (the CVAE's trajectory from the stage's
       first observation) in `LoopTrace.plans` (off by default: the trace stays small and
       the default loop compiles as before).
@@ -266,6 +270,7 @@ class LoopConfig:
     uniform_pace: bool = struct.field(pytree_node=False, default=False)
     place_frames: int = struct.field(pytree_node=False, default=0)
     release_ease: float = struct.field(pytree_node=False, default=0.0)
+    target_inset: float | None = struct.field(pytree_node=False, default=None)
 
     def validate(self) -> "LoopConfig":
         if self.mode not in MODES:
@@ -317,6 +322,13 @@ class LoopConfig:
         if self.release_ease and not self.place_frames:
             raise ValueError("LoopConfig.release_ease needs place_frames >= 1 (the frames in "
                              "which the grippers ease back before the release)")
+        if self.target_inset is not None:
+            if not self.target_inset >= 0.0:
+                raise ValueError(f"LoopConfig.target_inset must be None or >= 0 (metres), got "
+                                 f"{self.target_inset}")
+            if self.robot != "floating" or self.observe != "vertices":
+                raise ValueError('LoopConfig.target_inset needs robot="floating" and '
+                                 'observe="vertices" (it bounds the grippers by the observed cloud)')
         if self.max_replans < 1 or self.settle_frames < 0 or self.steps_per_frame < 1:
             raise ValueError("max_replans >= 1, settle_frames >= 0, steps_per_frame >= 1")
         return self
@@ -570,6 +582,17 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
         """Metres: the farthest any point moves over a plan [M, N, 3]."""
         return jnp.max(jnp.linalg.norm(traj[-1] - traj[0], axis=-1))
 
+    def round_bounds(state):
+        """{} without `target_inset`, else {"lo", "hi"} [2]: the xy box of the observed
+        cloud, `target_inset` inside its edges (a box thinner than twice the inset is its
+        midline), which bounds the round's waypoints."""
+        if config.target_inset is None:
+            return {}
+        xy = state.positions[point_ids][:, :2]
+        lo, hi = jnp.min(xy, axis=0) + config.target_inset, jnp.max(xy, axis=0) - config.target_inset
+        mid = 0.5 * (lo + hi)
+        return {"lo": jnp.minimum(lo, mid), "hi": jnp.maximum(hi, mid)}
+
     def place_grasps(state, under, grasped_at):
         """Moves each closed gripper, over `place_frames` frames and still closed, back
         by `release_ease` of its horizontal travel since `grasped_at` [2, 3] (where the
@@ -699,6 +722,9 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
             if config.grasp_stack:
                 # The gripper keeps its offset from the held point: the point follows its plan.
                 way = jnp.where(stack_grasp, way + (start - p0)[:, None, :], way)
+            if config.target_inset is not None:
+                # Over the garment as it lay when the round began, inset from its edges.
+                way = way.at[..., :2].set(jnp.clip(way[..., :2], ext["lo"], ext["hi"]))
             way = jnp.where(active[:, None, None], way, start[:, None, :])
             if arm_mode:
                 # The arms execute the waypoints; the grippers go where the fingertips are.
@@ -720,7 +746,7 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
             under = state.positions[point_ids] if config.place_frames else None
             init = (state, jnp.zeros(2, jnp.int32), jnp.zeros(2, bool), jnp.asarray(False),
                     no_plan, no_plan, jnp.asarray(0, jnp.int32), k_round,
-                    {"q": q_arm} if arm_mode else {})
+                    {"q": q_arm} if arm_mode else round_bounds(state))
             (state, _, _, _, first_plan, _, _, _, ext), (fr, cpos, cval, active, ext_out) = jax.lax.scan(
                 one_plan, init, jnp.arange(config.max_replans))
             out = dict(contacts=cpos, valid=cval, used=jnp.sum(active.astype(jnp.int32)),
