@@ -241,7 +241,9 @@ class LoopConfig:
     target_inset: metres, or None (the default: off). Every waypoint of a grasp round is
       kept (in xy) inside the box of the cloud observed when the round began, this far in
       from its edges, so that no grasp is carried past the garment's edge (the smallest
-      shorts' hem corners above went 0-6 cm past the waist).
+      shorts' hem corners above went 0-6 cm past the waist). Session 43 (those 11 shorts,
+      against the shipped loop's 1 in the same process [CPU]): an inset of 0 folded 1 (1
+      gained, 1 lost), 0.02 m 2 (2 gained, 1 lost).
     record_plans: keep each stage's first plan (the CVAE's trajectory from the stage's
       first observation) in `LoopTrace.plans` (off by default: the trace stays small and
       the default loop compiles as before).
