@@ -584,13 +584,13 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
         """Metres: the farthest any point moves over a plan [M, N, 3]."""
         return jnp.max(jnp.linalg.norm(traj[-1] - traj[0], axis=-1))
 
-    def round_bounds(state):
-        """{} without `target_inset`, else {"lo", "hi"} [2]: the xy box of the observed
-        cloud, `target_inset` inside its edges (a box thinner than twice the inset is its
-        midline), which bounds the round's waypoints."""
+    def round_bounds(cloud):
+        """{} without `target_inset`, else {"lo", "hi"} [2]: the xy box of `cloud` [N, 3]
+        (the round's first observation), `target_inset` inside its edges (a box thinner
+        than twice the inset is its midline), which bounds the round's waypoints."""
         if config.target_inset is None:
             return {}
-        xy = state.positions[point_ids][:, :2]
+        xy = cloud[:, :2]
         lo, hi = jnp.min(xy, axis=0) + config.target_inset, jnp.max(xy, axis=0) - config.target_inset
         mid = 0.5 * (lo + hi)
         return {"lo": jnp.minimum(lo, mid), "hi": jnp.maximum(hi, mid)}
@@ -744,11 +744,13 @@ def fold_closed_loop(planner: Planner, model: sim.ClothModel, state: sim.ClothSt
             """One grasp round: up to max_replans plans (a new grasp at the first), then
             release and settle. Returns (state, q_arm, per-round outputs)."""
             no_plan = jnp.zeros((planner.cvae_config.num_frames, point_ids.shape[0], 3), jnp.float32)
-            # (the stack the round's grasps will be placed on)
-            under = state.positions[point_ids] if config.place_frames else None
+            # The round's first cloud: the stack its grasps are placed on, the box that
+            # bounds its waypoints (only the floating grippers observing vertices use it).
+            under = (state.positions[point_ids]
+                     if config.place_frames or config.target_inset is not None else None)
             init = (state, jnp.zeros(2, jnp.int32), jnp.zeros(2, bool), jnp.asarray(False),
                     no_plan, no_plan, jnp.asarray(0, jnp.int32), k_round,
-                    {"q": q_arm} if arm_mode else round_bounds(state))
+                    {"q": q_arm} if arm_mode else round_bounds(under))
             (state, _, _, _, first_plan, _, _, _, ext), (fr, cpos, cval, active, ext_out) = jax.lax.scan(
                 one_plan, init, jnp.arange(config.max_replans))
             out = dict(contacts=cpos, valid=cval, used=jnp.sum(active.astype(jnp.int32)),
