@@ -37,6 +37,15 @@ def moving_planner(advance: float, lift: float, rise: float = 0.0) -> Planner:
     return Planner(cvae, cc.init_params(CONTACT, jax.random.PRNGKey(1), N), CVAE, CONTACT)
 
 
+def moving_path(cloud, u, advance: float = 0.2, lift: float = 0.1, rise: float = 0.0):
+    """Metres [..., 3]: how far `moving_planner(advance, lift, rise)`'s plan from `cloud`
+    [N, 3] has moved every point at progress u (frame 20 u): its normalised path times
+    the cloud's radius about its mean."""
+    scale = np.max(np.linalg.norm(cloud - cloud.mean(0), axis=-1))
+    u = np.asarray(u, np.float64)[..., None]
+    return scale * np.concatenate([0 * u, advance * u, lift * np.sin(np.pi * u) + rise * u], -1)
+
+
 def two_tshirts():
     """Two small T-shirts (about 300 vertices each) for compile-light loops."""
     from mfjax.garments import sample_garments

@@ -5,7 +5,7 @@ per run; tests/test_closed_loop.py has the loop's mechanics)."""
 import numpy as np
 import pytest
 
-from loop_models import LOOP, garments, moving_planner, planner, stages  # noqa: F401 (module fixtures)
+from loop_models import LOOP, garments, moving_path, moving_planner, planner, stages  # noqa: F401 (module fixtures)
 from mfjax.control import episode
 from mfjax.control.closed_loop import PLACE_HEIGHT, LoopConfig
 from mfjax.folding.plans import PLACE_RADIUS
@@ -76,8 +76,7 @@ def test_finish_plan_carries_the_last_plan_to_its_end(planner, garments, stages)
     np.testing.assert_array_equal(fr[True][:k], fr[False][:k])  # the first plan alike
     ids = runs[False]["point_ids"][0]
     obs = fr[False][k - 1][ids]  # what the second plan observes
-    scale = np.max(np.linalg.norm(obs - obs.mean(0), axis=-1))
-    path = lambda u: scale * np.array([0.0, 0.2 * u, 0.1 * np.sin(np.pi * u)])
+    path = lambda u: moving_path(obs, u)
     tr = runs[False]["trace"]
     held = tr.contacts[0, 0, 1][tr.contact_valid[0, 0, 1]]
     assert len(held) > 0
@@ -104,8 +103,7 @@ def test_contact_direction_off_follows_the_planned_path(planner, garments, stage
     assert len(grasped) > 0
     model, state = episode.start_batch(garments[:1])
     obs = np.asarray(state.positions)[0][ids]  # the first observation (layers separated)
-    scale = np.max(np.linalg.norm(obs - obs.mean(0), axis=-1))
-    path = lambda f: scale * np.array([0.0, 0.2 * f / 20, 0.1 * np.sin(np.pi * f / 20)])
+    path = lambda f: moving_path(obs, f / 20)
     want = path(k) - path(1) / LOOP.steps_per_frame
     for c in grasped:
         v = ids[np.argmin(np.linalg.norm(obs - c, axis=-1))]
@@ -207,9 +205,7 @@ def test_uniform_pace_in_the_loop_executes_the_retimed_path(planner, garments, s
     assert len(grasped) > 0
     model, state = episode.start_batch(garments[:1])
     obs = np.asarray(state.positions)[0][ids]
-    scale = np.max(np.linalg.norm(obs - obs.mean(0), axis=-1))
-    u = np.arange(21) / 20
-    path = scale * np.stack([0 * u, 0.2 * u, 0.1 * np.sin(np.pi * u)], -1)
+    path = moving_path(obs, np.arange(21) / 20)
     want = _arc_retimed(path, k) - _arc_retimed(path, 1) / LOOP.steps_per_frame
     plain = path[k] - path[1] / LOOP.steps_per_frame
     assert np.linalg.norm(want - plain) > 2e-3  # the re-timing moves that frame's target
@@ -243,9 +239,7 @@ def test_place_frames_lower_the_grasps_onto_the_stack_before_the_release(garment
     assert len(grasped) > 0
     # A grasped point trails its gripper by the gripper's first step (it is grabbed at
     # the step's start): the plan's frame-1 motion / steps_per_frame (as in the test above).
-    scale = np.max(np.linalg.norm(under - under.mean(0), axis=-1))
-    u = 1 / 20
-    trail = scale * np.array([0, 0.1 * u, 0.1 * np.sin(np.pi * u) + 0.1 * u]) / LOOP.steps_per_frame
+    trail = moving_path(under, 1 / 20, advance=0.1, rise=0.1) / LOOP.steps_per_frame
     lowered = on_cloth = 0
     for c in grasped:
         v = ids[np.argmin(np.linalg.norm(under - c, axis=-1))]
@@ -308,8 +302,7 @@ def test_target_inset_keeps_the_grasps_over_the_garment(garments, stages):
     assert 0.0 < inset < 0.5 * np.ptp(obs[:, 1])
     out = episode.run_closed_loop(down, garments[:1], stages, seed=0,
                                   config=free_cfg.replace(target_inset=inset))
-    scale = np.max(np.linalg.norm(obs - obs.mean(0), axis=-1))
-    trail_y = -scale * 0.2 * (1 / 20) / LOOP.steps_per_frame  # (the first step's, in y)
+    trail_y = moving_path(obs, 1 / 20, advance=-0.2)[1] / LOOP.steps_per_frame  # (in y)
     stopped = 0
     for v in verts:
         y = out["frames"][0, :P, v, 1]
